@@ -1,0 +1,232 @@
+"""MAVLink links over UDP/TCP that never block, named by pymavlink connection strings.
+
+``udpin:HOST:PORT`` (or ``udp:``) binds and answers every peer that has sent to it;
+``udpout:HOST:PORT`` sends to a fixed address (and hears its replies); ``tcp:HOST:PORT``
+connects as a client (ArduPilot SITL's serial 0 on 5760); ``tcpin:HOST:PORT`` accepts one.
+
+:meth:`Link.recv` drains *every* pending datagram at once and hands back decoded messages with
+their raw bytes, so a router can forward bytes unchanged.  Each UDP datagram is parsed on its
+own: a truncated frame is dropped and counted instead of poisoning the next datagram.
+pymavlink does all framing and CRC checks.
+"""
+from __future__ import annotations
+
+import errno
+import select
+import socket
+from dataclasses import dataclass, field
+
+from .dialect import mavlink, new_encoder
+
+MAX_UDP_PEERS = 16   # udpin answers at most this many distinct senders (newest kept)
+
+
+@dataclass(slots=True)
+class Received:
+    msg: object          # a pymavlink message
+    raw: bytes           # the exact bytes received (msg.get_msgbuf())
+    addr: tuple | None   # the sender's address
+
+
+@dataclass
+class LinkStats:
+    datagrams: int = 0
+    messages: int = 0
+    bad_data: int = 0        # CRC errors, garbage, unknown message ids
+    truncated: int = 0       # a datagram that ended inside a frame
+    send_errors: int = 0
+    rejections: list[str] = field(default_factory=list)   # newest reasons, for reporting
+
+    def reject(self, reason: str) -> None:
+        self.rejections.append(reason)
+        if len(self.rejections) > 64:
+            del self.rejections[:32]
+
+
+def parse_connection(conn: str) -> tuple[str, str, int]:
+    """'udpin:127.0.0.1:14540' -> ('udpin', '127.0.0.1', 14540); clear error otherwise."""
+    parts = conn.split(":")
+    if len(parts) != 3 or parts[0] not in ("udp", "udpin", "udpout", "tcp", "tcpin"):
+        raise ValueError(f"connection {conn!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, "
+                         f"tcp:HOST:PORT or tcpin:HOST:PORT")
+    kind, host, port_s = parts
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ValueError(f"connection {conn!r}: port {port_s!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise ValueError(f"connection {conn!r}: port {port} out of range")
+    return ("udpin" if kind == "udp" else kind), host, port
+
+
+def _reset_parser(p: mavlink.MAVLink) -> bool:
+    """Forget a partial frame; True if there was one."""
+    partial = p.buf_len() > 0
+    p.buf = bytearray()
+    p.buf_index = 0
+    p.expected_length = mavlink.HEADER_LEN_V1 + 2
+    p.have_prefix_error = False
+    return partial
+
+
+class Link:
+    """One MAVLink endpoint.  ``recv()`` returns everything pending; ``send()`` never blocks."""
+
+    def __init__(self, conn: str, system_id: int = 1, component_id: int = 1):
+        self.conn = conn
+        self.kind, host, port = parse_connection(conn)
+        self.encoder = new_encoder(system_id, component_id)
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.stats = LinkStats()
+        self.peers: list[tuple] = []          # where udpin replies go
+        self._listen: socket.socket | None = None
+        self.sock: socket.socket | None = None
+        if self.kind == "udpin":
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.sock.bind((host, port))
+        elif self.kind == "udpout":
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
+            self.peers = [(host, port)]
+        elif self.kind == "tcp":
+            self.sock = socket.create_connection((host, port), timeout=5.0)
+            self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        else:  # tcpin
+            self._listen = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self._listen.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._listen.bind((host, port))
+            self._listen.listen(1)
+            self._listen.setblocking(False)
+        if self.sock is not None:
+            self.sock.setblocking(False)
+            if self.kind.startswith("udp"):
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+
+    @property
+    def local_address(self) -> tuple:
+        return (self.sock or self._listen).getsockname()
+
+    def fileno(self) -> int:
+        return (self.sock or self._listen).fileno()
+
+    # -- receiving ---------------------------------------------------------------------
+    def recv(self, max_datagrams: int = 10_000) -> list[Received]:
+        """Every message pending on the socket now (never blocks)."""
+        out: list[Received] = []
+        if self.kind == "tcpin" and self.sock is None:
+            self._accept()
+            if self.sock is None:
+                return out
+        for _ in range(max_datagrams):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:   # e.g. ECONNREFUSED from a udpout peer not yet up
+                if e.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
+                    if self.kind.startswith("tcp"):
+                        self._closed()
+                    continue
+                raise
+            if self.kind.startswith("tcp"):
+                if not data:
+                    self._closed()
+                    break
+                addr = None
+            self.stats.datagrams += 1
+            if self.kind == "udpin":
+                self._remember(addr)
+            self._parse(data, addr, out, stream=self.kind.startswith("tcp"))
+        return out
+
+    def _parse(self, data: bytes, addr, out: list[Received], stream: bool) -> None:
+        try:
+            msgs = self.parser.parse_buffer(data) or []
+        except Exception as e:   # pymavlink raises on some malformed payloads
+            msgs = []
+            self.stats.bad_data += 1
+            self.stats.reject(f"undecodable frame from {addr}: {e}")
+            _reset_parser(self.parser)
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.stats.bad_data += 1
+                reason = getattr(m, "reason", "bad data")
+                self.stats.reject(f"bad data from {addr}: {reason}")
+                continue
+            self.stats.messages += 1
+            out.append(Received(m, bytes(m.get_msgbuf()), addr))
+        if not stream and _reset_parser(self.parser):
+            self.stats.truncated += 1
+            self.stats.reject(f"truncated frame from {addr}")
+
+    def _remember(self, addr) -> None:
+        if addr in self.peers:
+            return
+        self.peers.append(addr)
+        if len(self.peers) > MAX_UDP_PEERS:
+            del self.peers[0]
+
+    def _accept(self) -> None:
+        try:
+            s, _ = self._listen.accept()
+        except (BlockingIOError, InterruptedError):
+            return
+        s.setblocking(False)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock = s
+
+    def _closed(self) -> None:
+        if self.kind == "tcpin" and self.sock is not None:
+            self.sock.close()
+            self.sock = None
+            _reset_parser(self.parser)
+
+    def wait(self, timeout: float) -> bool:
+        """Block until something is readable or ``timeout`` s passed."""
+        r, _, _ = select.select([self], [], [], max(0.0, timeout))
+        return bool(r)
+
+    # -- sending -----------------------------------------------------------------------
+    def encode(self, msg) -> bytes:
+        """Frame ``msg`` with this link's system/component id and sequence number."""
+        return msg.pack(self.encoder)
+
+    def send(self, msg) -> bytes:
+        data = self.encode(msg)
+        self.send_bytes(data)
+        return data
+
+    def send_bytes(self, data: bytes) -> None:
+        """Send raw, already framed bytes (routing keeps them unchanged)."""
+        if self.sock is None:
+            return
+        try:
+            if self.kind.startswith("tcp"):
+                self.sock.send(data)
+            else:
+                for peer in self.peers:
+                    self.sock.sendto(data, peer)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            self.stats.send_errors += 1
+        except OSError:
+            self.stats.send_errors += 1
+
+    def close(self) -> None:
+        for s in (self.sock, self._listen):
+            if s is not None:
+                s.close()
+        self.sock = self._listen = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def wait_any(links: list[Link], timeout: float) -> list[Link]:
+    """Links with something to read, waiting at most ``timeout`` s."""
+    r, _, _ = select.select(links, [], [], max(0.0, timeout))
+    return r

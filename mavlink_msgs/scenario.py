@@ -1,0 +1,212 @@
+"""Scenario files: one experiment, read by every process (plant, companion, fly, sim).
+
+A scenario is TOML; ``--scenario unified`` names a built-in one (``mavlink_msgs/scenarios/``),
+anything else is a path.  Each process takes what concerns it: the plant the profile, initial
+state, noise, seed and wind; the companion the barriers; the pilot the reference and the timed
+parameter events.  Loading is strict (unknown/missing keys are errors)::
+
+    name = "unified"
+    description = "..."
+    profile = "paper"
+    duration = 30.0          # s of simulated flight
+    seed = 1
+    noise = 1.0              # scale on the profile's [noise] (0 = noise-free)
+
+    [initial]                # NED / FRD, SI; the vehicle starts airborne and armed here
+    position = [0, 0, -3]
+    velocity = [1.6, 0, 0.9]
+    attitude = [0, 0, 0]     # roll, pitch, yaw (rad)
+    rates = [0, 0, 0]
+
+    [reference]              # r_d = offset + amplitude * sin(omega t)   (paper §V)
+    amplitude = [3, 3, 3]
+    omega = [0.5, 0.4, 0.3]
+    offset = [0, 0, -3]
+    yaw = "atan2"            # psi_d = atan2(y_d, x_d), or a number (rad)
+
+    [[barrier]]              # any number; kinds: see profile.RELATIVE_DEGREE
+    kind = "lateral_velocity"
+    center = [0, 0]
+    limit = [4, 2]
+    r = 4                    # optional (even, >= 2), default 4
+    poles = [10, 10, 10]     # optional, default: the profile's [poles]
+    enabled = true           # optional
+
+    [[event]]                # timed PARAM_SETs the pilot sends to the companion
+    t = 10.0
+    set = { QS_LV_LIM_X = 1.25, QS_LV_LIM_Y = 0.9 }
+
+    [wind]                   # optional external force on the plant (N, NED)
+    force = [0, 0, 0]
+    gust = 0.0               # 1-sigma of a first-order gust force (N)
+    gust_tau = 2.0           # s
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from .profile import RELATIVE_DEGREE, ProfileError, _num, _vec, check_keys
+
+BUILTIN_DIR = "scenarios"
+# How many states each barrier kind constrains (its centre/limit length); tilt takes one angle.
+BARRIER_STATES = {"altitude_position": 1, "altitude_velocity": 1, "altitude_combined": 2,
+                  "lateral_position": 2, "lateral_velocity": 2, "tilt": 1}
+
+
+@dataclass(frozen=True)
+class BarrierConfig:
+    kind: str
+    center: tuple[float, ...]
+    limit: tuple[float, ...]
+    r: int = 4
+    poles: tuple[float, ...] | None = None     # None: the profile's default
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class Reference:
+    amplitude: tuple[float, float, float]
+    omega: tuple[float, float, float]
+    offset: tuple[float, float, float]
+    yaw: str | float = "atan2"
+
+    def position(self, t: float) -> tuple[float, float, float]:
+        return tuple(o + a * math.sin(w * t) for a, w, o in zip(self.amplitude, self.omega, self.offset))
+
+    def derivatives(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """(r_d, ṙ_d, r̈_d) at t, exact (no differencing)."""
+        p = self.position(t)
+        v = tuple(a * w * math.cos(w * t) for a, w in zip(self.amplitude, self.omega))
+        acc = tuple(-a * w * w * math.sin(w * t) for a, w in zip(self.amplitude, self.omega))
+        return p, v, acc
+
+    def yaw_at(self, t: float) -> float:
+        if self.yaw == "atan2":
+            x, y, _ = self.position(t)
+            return math.atan2(y, x)    # paper §V: psi_d = atan2(y_d, x_d)
+        return float(self.yaw)
+
+
+@dataclass(frozen=True)
+class Initial:
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    attitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rates: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Event:
+    t: float
+    set: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Wind:
+    force: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust: float = 0.0
+    gust_tau: float = 2.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    profile: str
+    duration: float
+    seed: int
+    noise: float
+    initial: Initial
+    reference: Reference
+    barriers: tuple[BarrierConfig, ...]
+    events: tuple[Event, ...] = ()
+    wind: Wind = field(default_factory=Wind)
+    path: str = ""
+
+
+def _barrier(i: int, b: dict, where: str) -> BarrierConfig:
+    w = f"{where} [[barrier]] #{i + 1}"
+    check_keys(w, b, {"kind", "center", "limit"}, {"r", "poles", "enabled"})
+    kind = b["kind"]
+    if kind not in BARRIER_STATES:
+        raise ProfileError(f"{w}: kind {kind!r} unknown; expected one of {sorted(BARRIER_STATES)}")
+    n = BARRIER_STATES[kind]
+    center = _vec(f"{w}.center", b["center"], n)
+    limit = _vec(f"{w}.limit", b["limit"], n, positive=True)
+    r = b.get("r", 4)
+    if not isinstance(r, int) or isinstance(r, bool) or r < 2 or r % 2:
+        raise ProfileError(f"{w}.r: must be an even integer >= 2, got {r!r}")
+    poles = b.get("poles")
+    if poles is not None:
+        poles = _vec(f"{w}.poles", poles, RELATIVE_DEGREE[kind], positive=True)
+    enabled = b.get("enabled", True)
+    if not isinstance(enabled, bool):
+        raise ProfileError(f"{w}.enabled: expected true or false, got {enabled!r}")
+    return BarrierConfig(kind, center, limit, r, poles, enabled)
+
+
+def parse_scenario(data: dict, where: str) -> Scenario:
+    check_keys(where, data, {"name", "description", "profile", "duration", "initial", "reference"},
+               {"seed", "noise", "barrier", "event", "wind"})
+    ini = data["initial"]
+    check_keys(f"{where} [initial]", ini, set(), {"position", "velocity", "attitude", "rates"})
+    initial = Initial(**{k: _vec(f"initial.{k}", v, 3) for k, v in ini.items()})
+    ref = data["reference"]
+    check_keys(f"{where} [reference]", ref, {"amplitude", "omega", "offset"}, {"yaw"})
+    yaw = ref.get("yaw", "atan2")
+    if yaw != "atan2":
+        yaw = _num("reference.yaw", yaw)
+    reference = Reference(_vec("reference.amplitude", ref["amplitude"], 3),
+                          _vec("reference.omega", ref["omega"], 3), _vec("reference.offset", ref["offset"], 3), yaw)
+    barriers = tuple(_barrier(i, b, where) for i, b in enumerate(data.get("barrier", [])))
+    events = []
+    for i, ev in enumerate(data.get("event", [])):
+        check_keys(f"{where} [[event]] #{i + 1}", ev, {"t", "set"})
+        if not isinstance(ev["set"], dict) or not ev["set"]:
+            raise ProfileError(f"{where} [[event]] #{i + 1}.set: expected a table of PARAM = value")
+        vals = {str(k): _num(f"event.set.{k}", v) for k, v in ev["set"].items()}
+        if any(len(k) > 16 for k in vals):
+            raise ProfileError(f"{where} [[event]] #{i + 1}: MAVLink parameter ids are at most 16 characters")
+        events.append(Event(_num(f"event #{i + 1}.t", ev["t"], nonneg=True), vals))
+    wind = Wind()
+    if "wind" in data:
+        wd = data["wind"]
+        check_keys(f"{where} [wind]", wd, set(), {"force", "gust", "gust_tau"})
+        wind = Wind(_vec("wind.force", wd.get("force", [0, 0, 0]), 3), _num("wind.gust", wd.get("gust", 0.0), nonneg=True),
+                    _num("wind.gust_tau", wd.get("gust_tau", 2.0), positive=True))
+    seed = data.get("seed", 1)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ProfileError(f"{where}: seed must be a non-negative integer, got {seed!r}")
+    for k in ("name", "description", "profile"):
+        if not isinstance(data[k], str):
+            raise ProfileError(f"{where}: {k} must be a string")
+    return Scenario(data["name"], data["description"], data["profile"],
+                    _num("duration", data["duration"], positive=True), seed,
+                    _num("noise", data.get("noise", 1.0), nonneg=True), initial, reference, barriers,
+                    tuple(sorted(events, key=lambda e: e.t)), wind, where)
+
+
+def builtin_scenarios() -> list[str]:
+    d = resources.files(__package__).joinpath(BUILTIN_DIR)
+    return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    if name_or_path in builtin_scenarios():
+        text = resources.files(__package__).joinpath(BUILTIN_DIR).joinpath(name_or_path + ".toml").read_text()
+        where = f"built-in scenario {name_or_path!r}"
+    else:
+        p = Path(name_or_path)
+        if not p.is_file():
+            raise ProfileError(f"scenario {name_or_path!r}: not a built-in ({', '.join(builtin_scenarios())}) "
+                               f"and no such file")
+        text, where = p.read_text(), str(p)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ProfileError(f"{where}: not valid TOML: {e}") from None
+    return parse_scenario(data, where)

@@ -1,0 +1,1 @@
+"""The bundled quadrotor plant emulator: a MAVLink-speaking stand-in for an autopilot SITL."""
