@@ -34,7 +34,7 @@ parameter events.  Loading is strict (unknown/missing keys are errors)::
 
     [[event]]                # timed PARAM_SETs the pilot sends to the companion
     t = 10.0
-    set = { QS_LV_LIM_X = 1.25, QS_LV_LIM_Y = 0.9 }
+    set = { QS_LV_LIM1 = 1.25, QS_LV_LIM2 = 0.9 }
 
     [wind]                   # optional external force on the plant (N, NED)
     force = [0, 0, 0]

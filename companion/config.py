@@ -1,0 +1,152 @@
+"""The barrier configuration the filter runs with, and its MAVLink parameter names.
+
+One barrier per kind, all six always present (disabled ones included), so that every centre,
+limit, r, pole and enable is a parameter a GCS can read and set in flight (the paper's mid-flight
+limit change is one PARAM_SET).  Names are ``QS_<KIND>_<FIELD>`` — at most 16 characters, as
+PARAM_SET's param_id allows:
+
+    kinds   AP altitude_position   AV altitude_velocity   AZ altitude_combined (z, ż)
+            LP lateral_position    LV lateral_velocity    TL tilt
+    fields  EN (0/1)  C1 C2 (centres)  LIM1 LIM2 (limits)  R (even power)  POLE1..POLE4
+
+Every change is validated as a whole (cbfpy-style): a value that would make a barrier
+meaningless (limit ≤ 0, odd r, a non-positive pole) is refused with a reason and changes nothing.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from mavlink_msgs.profile import RELATIVE_DEGREE, Profile
+from mavlink_msgs.scenario import BARRIER_STATES, BarrierConfig
+
+KIND_CODES = {"altitude_position": "AP", "altitude_velocity": "AV", "altitude_combined": "AZ",
+              "lateral_position": "LP", "lateral_velocity": "LV", "tilt": "TL"}
+ALTITUDE_KINDS = ("altitude_position", "altitude_velocity", "altitude_combined")
+LATERAL_KINDS = ("lateral_position", "lateral_velocity", "tilt")
+# Priority when the QPs are infeasible and something must give (lower = kept longer):
+# the tilt barrier keeps the vehicle flyable, position limits are the hard geofence,
+# velocity limits give first.  Actuator limits (priority 0) are never relaxed.
+PRIORITY = {"tilt": 1, "altitude_position": 2, "altitude_combined": 2, "lateral_position": 2,
+            "altitude_velocity": 3, "lateral_velocity": 3}
+# Placeholders for kinds a scenario does not configure (disabled until enabled by parameter).
+_DEFAULTS = {"altitude_position": ((-3.0,), (2.0,)), "altitude_velocity": ((0.0,), (1.0,)),
+             "altitude_combined": ((-3.0, 0.0), (2.0, 1.0)), "lateral_position": ((0.0, 0.0), (2.0, 2.0)),
+             "lateral_velocity": ((0.0, 0.0), (2.0, 2.0)), "tilt": ((0.0,), (0.6,))}
+
+
+@dataclass(frozen=True)
+class ActiveBarrier:
+    cfg: BarrierConfig
+    poles: tuple[float, ...]
+
+
+class BarrierSet:
+    """The six barriers and their poles; mutable by parameter, read once per control step."""
+
+    def __init__(self, profile: Profile, configs: tuple[BarrierConfig, ...] = ()):
+        self.profile = profile
+        self._cfg: dict[str, BarrierConfig] = {}
+        for kind, (c, p) in _DEFAULTS.items():
+            self._cfg[kind] = BarrierConfig(kind, c, p, 4, getattr(profile.poles, kind), False)
+        seen = set()
+        for cfg in configs:
+            if cfg.kind in seen:
+                raise ValueError(f"barrier {cfg.kind!r} configured twice")
+            seen.add(cfg.kind)
+            full = replace(cfg, poles=cfg.poles or getattr(profile.poles, cfg.kind))
+            _validate(full)
+            self._cfg[cfg.kind] = full
+        self.version = 0          # bumped on every change (for reporting)
+
+    def active(self, kinds=None) -> list[ActiveBarrier]:
+        return [ActiveBarrier(c, c.poles) for k, c in self._cfg.items()
+                if c.enabled and (kinds is None or k in kinds)]
+
+    def get(self, kind: str) -> BarrierConfig:
+        return self._cfg[kind]
+
+    # -- parameters ------------------------------------------------------------------------
+    def param_names(self) -> list[str]:
+        names = []
+        for kind, code in KIND_CODES.items():
+            n = BARRIER_STATES[kind]
+            names.append(f"QS_{code}_EN")
+            names += [f"QS_{code}_C{i + 1}" for i in range(n)]
+            names += [f"QS_{code}_LIM{i + 1}" for i in range(n)]
+            names.append(f"QS_{code}_R")
+            names += [f"QS_{code}_POLE{i + 1}" for i in range(RELATIVE_DEGREE[kind])]
+        return names
+
+    def get_param(self, name: str) -> float:
+        kind, field, idx = _split(name)
+        c = self._cfg[kind]
+        if field == "EN":
+            return 1.0 if c.enabled else 0.0
+        if field == "R":
+            return float(c.r)
+        return float({"C": c.center, "LIM": c.limit, "POLE": c.poles}[field][idx])
+
+    def set_param(self, name: str, value: float) -> str | None:
+        """Apply one parameter; None on success, else the reason it was refused (nothing changed)."""
+        try:
+            kind, field, idx = _split(name)
+        except KeyError:
+            return f"unknown parameter {name!r}"
+        if not math.isfinite(value):
+            return f"{name}: value {value!r} is not finite"
+        c = self._cfg[kind]
+        if field == "EN":
+            if value not in (0.0, 1.0):
+                return f"{name}: must be 0 or 1, got {value}"
+            new = replace(c, enabled=bool(value))
+        elif field == "R":
+            if value != int(value):
+                return f"{name}: must be an even integer, got {value}"
+            new = replace(c, r=int(value))
+        else:
+            attr = {"C": "center", "LIM": "limit", "POLE": "poles"}[field]
+            vals = list(getattr(c, attr))
+            vals[idx] = float(value)
+            new = replace(c, **{attr: tuple(vals)})
+        try:
+            _validate(new)
+        except ValueError as e:
+            return f"{name}: {e}"
+        self._cfg[kind] = new
+        self.version += 1
+        return None
+
+
+def _split(name: str) -> tuple[str, str, int]:
+    """'QS_LV_LIM2' -> ('lateral_velocity', 'LIM', 1); KeyError if it is not one of ours."""
+    parts = name.split("_")
+    if len(parts) != 3 or parts[0] != "QS":
+        raise KeyError(name)
+    kind = {v: k for k, v in KIND_CODES.items()}.get(parts[1])
+    if kind is None:
+        raise KeyError(name)
+    f = parts[2]
+    if f in ("EN", "R"):
+        return kind, f, 0
+    for prefix, count in (("LIM", BARRIER_STATES[kind]), ("POLE", RELATIVE_DEGREE[kind]), ("C", BARRIER_STATES[kind])):
+        if f.startswith(prefix) and f[len(prefix):].isdigit():
+            i = int(f[len(prefix):]) - 1
+            if 0 <= i < count:
+                return kind, prefix, i
+    raise KeyError(name)
+
+
+def _validate(c: BarrierConfig) -> None:
+    if c.r < 2 or c.r % 2:
+        raise ValueError(f"r must be an even integer >= 2, got {c.r}")
+    if not all(v > 0 and math.isfinite(v) for v in c.limit):
+        raise ValueError(f"limits must be finite and > 0, got {c.limit}")
+    if not all(math.isfinite(v) for v in c.center):
+        raise ValueError(f"centres must be finite, got {c.center}")
+    if c.kind == "tilt" and not 0 < c.limit[0] < math.pi / 2:
+        raise ValueError(f"tilt limit must be in (0, pi/2) rad, got {c.limit[0]}")
+    if c.poles is None or len(c.poles) != RELATIVE_DEGREE[c.kind]:
+        raise ValueError(f"{c.kind} needs {RELATIVE_DEGREE[c.kind]} poles, got {c.poles}")
+    if not all(p > 0 and math.isfinite(p) for p in c.poles):
+        raise ValueError(f"poles must be finite and > 0 (a Hurwitz ECBF polynomial), got {c.poles}")

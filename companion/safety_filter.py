@@ -1,0 +1,172 @@
+"""The safety filter: the paper's cascaded barrier QPs as a sans-I/O object (design.md §3, §7).
+
+``certify(state, nominal)`` is the whole contract (safe-control-gym's ``certify_action``): it takes
+a state estimate and a nominal rate command and returns the safe command and a record of what it
+did.  In order, every control step (paper Alg. 1 then Alg. 2):
+
+1. thrust QP (eq:u1-qp-control): F* = argmin ½(F − F̂)² s.t. every active altitude barrier,
+   0 ≤ F ≤ F_max;
+2. torque QP (eq:u2-qp-control): M* = argmin ½‖M − M̂‖² s.t. every active lateral barrier (with
+   F = F*, Ḟ = 0) and the actuator set at F* (a box, or the mixer's reachable polygon).
+
+The nominal torque M̂ comes from the nominal rates through the profile's rate-loop model, and M*
+goes back to the rate request that produces it (:mod:`companion.bridge`).  The yaw rate passes.
+
+Infeasibility (paper §VI) never forwards the nominal: :func:`companion.qp.solve_projection`
+relaxes barriers lowest priority first (velocity, then position, then tilt) with heavily
+penalised slacks, keeping the actuator limits hard; every such step is flagged in the record.
+
+:class:`SafetyFilter` adds the little state a running loop needs: the newest nominal (held
+until the next one arrives, dropped as stale after a bound, design §5) and counters.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from mavlink_msgs.profile import Profile
+
+from . import qp
+from .actuation import thrust_input_constraints, torque_input_constraints
+from .barriers import barrier_constraint
+from .bridge import rates_to_torques, torques_to_rates
+from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
+from .nominal import RateCommand
+from .state import Model, VehicleState
+
+# Below this change of input the filter counts as "not intervening" (pure round-off).
+INTERVENE_TOL = 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class BarrierReport:
+    kind: str
+    h: float                  # barrier value on the state the filter saw
+    margin: float             # constraint value a·u* + b at the safe input (>= 0 when met)
+    active: bool              # the constraint is tight at the solution (it shaped the command)
+    relaxed: bool             # given up by the infeasibility policy this step
+    chain: tuple[float, ...]  # ECBF chain h_0..h_{δ−1}: all >= 0 inside the invariant set
+
+
+@dataclass(frozen=True, slots=True)
+class FilterRecord:
+    t: float
+    nominal: tuple[float, float, float]   # F̂, τ̂x, τ̂y
+    safe: tuple[float, float, float]      # F*, τx*, τy*
+    barriers: tuple[BarrierReport, ...]
+    thrust_status: str
+    torque_status: str
+    intervened: bool
+    solve_time: float                     # s, both QPs with their constraint assembly
+
+    @property
+    def infeasible(self) -> bool:
+        return self.thrust_status != "optimal" or self.torque_status != "optimal"
+
+
+def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, profile: Profile,
+            model: Model, backend: str = "exact") -> tuple[RateCommand, FilterRecord]:
+    """The safe command for ``nominal`` at ``state``, and what the filter did."""
+    t0 = time.perf_counter()
+    F_max = profile.actuator.thrust_max
+    F_nom = min(max(nominal.F, 0.0), F_max)
+
+    # 1. Thrust QP (eq:u1-qp-control).
+    alt = barriers.active(ALTITUDE_KINDS)
+    alt_c = [barrier_constraint(b.cfg, b.poles, state, model) for b in alt]
+    cons = thrust_input_constraints(F_max) + [
+        qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(alt, alt_c)]
+    res_F = qp.solve_projection((F_nom,), cons, backend=backend)
+    F_star = res_F.u[0]
+    n_in_F = len(cons) - len(alt_c)
+
+    # 2. Torque QP (eq:u2-qp-control) with F = F*.
+    rates_nom = (nominal.p, nominal.q, nominal.r)
+    tau_nom = rates_to_torques(rates_nom, state.omega, model.inertia, profile.rate_gain)
+    lat = barriers.active(LATERAL_KINDS)
+    lat_c = [barrier_constraint(b.cfg, b.poles, state, model, F=F_star) for b in lat]
+    in_cons, tau_z = torque_input_constraints(profile, F_star, tau_nom[2])
+    cons_M = list(in_cons) + [
+        qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(lat, lat_c)]
+    res_M = qp.solve_projection((tau_nom[0], tau_nom[1]), cons_M, backend=backend)
+    M = res_M.u
+    n_in_M = len(in_cons)
+
+    rates = torques_to_rates((M[0], M[1], tau_z), state.omega, model.inertia, profile.rate_gain)
+    # Yaw passes (design §3) unless the rotor set forced τz down (then the rate that produces it).
+    r_safe = nominal.r if tau_z == tau_nom[2] else rates[2]
+    safe = RateCommand(F_star, rates[0], rates[1], r_safe)
+    solve_time = time.perf_counter() - t0
+
+    reports = []
+    for res, offset, group, cs in ((res_F, n_in_F, alt, alt_c), (res_M, n_in_M, lat, lat_c)):
+        u = res.u
+        for j, (b, c) in enumerate(zip(group, cs)):
+            k = offset + j
+            margin = sum(ai * ui for ai, ui in zip(c.a, u)) + c.b
+            reports.append(BarrierReport(b.cfg.kind, c.h, margin, k in res.active, k in res.relaxed, c.chain))
+    intervened = (abs(F_star - F_nom) > INTERVENE_TOL or abs(M[0] - tau_nom[0]) > INTERVENE_TOL
+                  or abs(M[1] - tau_nom[1]) > INTERVENE_TOL)
+    rec = FilterRecord(state.t, (F_nom, tau_nom[0], tau_nom[1]), (F_star, M[0], M[1]), tuple(reports),
+                       res_F.status, res_M.status, intervened, solve_time)
+    return safe, rec
+
+
+@dataclass
+class FilterCounters:
+    steps: int = 0
+    intervened: int = 0
+    infeasible: int = 0
+    stale_nominal: int = 0
+
+
+@dataclass
+class SafetyFilter:
+    """Holds the newest nominal and answers each state (and each nominal) with a safe command.
+
+    Sans-I/O: callers feed timestamps of the vehicle's clock (design §2); nothing here reads a
+    clock to decide anything (``solve_time`` is only measured).
+    """
+
+    profile: Profile
+    barriers: BarrierSet
+    nominal_timeout: float = 0.5        # s of vehicle time a nominal stays valid
+    backend: str = "exact"
+    model: Model = None
+    counters: FilterCounters = field(default_factory=FilterCounters)
+    _nominal: RateCommand | None = None
+    _nominal_t: float = float("-inf")
+    _state: VehicleState | None = None
+    last_record: FilterRecord | None = None
+
+    def __post_init__(self):
+        if self.model is None:
+            self.model = Model.from_profile(self.profile)
+
+    def on_nominal(self, cmd: RateCommand, t: float) -> tuple[RateCommand, FilterRecord] | None:
+        """A new nominal (the newest wins); answered at once on the newest state, if any."""
+        self._nominal, self._nominal_t = cmd, t
+        return self._step() if self._state is not None else None
+
+    def on_state(self, state: VehicleState) -> tuple[RateCommand, FilterRecord] | None:
+        """A new state estimate; answered from the held nominal unless it is stale (then None)."""
+        self._state = state
+        if self._nominal is None:
+            return None
+        if state.t - self._nominal_t > self.nominal_timeout:
+            self.counters.stale_nominal += 1
+            return None
+        return self._step()
+
+    @property
+    def state(self) -> VehicleState | None:
+        return self._state
+
+    def _step(self) -> tuple[RateCommand, FilterRecord]:
+        safe, rec = certify(self._state, self._nominal, self.barriers, self.profile, self.model, self.backend)
+        c = self.counters
+        c.steps += 1
+        c.intervened += rec.intervened
+        c.infeasible += rec.infeasible
+        self.last_record = rec
+        return safe, rec
