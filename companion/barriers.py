@@ -1,0 +1,449 @@
+"""Barrier functions and their exact time derivatives, and the ECBF constraint (paper §II-A, §IV; design.md §3).
+
+Everything here is a pure function of (barrier configuration, state, model[, thrust]) on plain floats:
+no I/O, no numpy (2- and 3-vectors; see the module's tests for timings).
+
+How the derivatives are obtained
+--------------------------------
+Each barrier is a polynomial in a few *signals* s_i (z, ż, x, y, ẋ, ẏ, R33).  For a signal whose relative
+degree w.r.t. the QP input u ∈ R^m is δ, the model gives its **jet**: the input-free derivatives
+s, ṡ, …, s^(δ−1) and the top derivative s^(δ) = drift + gain·u, affine in u (class ``Jet``).  The model is
+the paper's, NED/FRD (design §2):
+
+* eq:lin_accel    r̈ = g e3 − (F/m) R e3           ⇒ ẍ = −(F/m)R13, ÿ = −(F/m)R23, z̈ = g − (F/m)R33
+* eq:Rdot         Ṙ = R[Ω]×                       ⇒ Ṙ_i3 = R_i1 q − R_i2 p
+* eq:omega_accel  IΩ̇ = τ − Ω × IΩ                 ⇒ R̈ = R[Ω]×² + R[Ω̇]×, affine in (τx, τy); τz does not
+                                                     enter column 3 of [Ω̇]× (= (q̇, −ṗ, 0)), so not R_i3.
+
+Lateral jets hold F constant (Ḟ = 0; F = F* from the thrust QP, design §3), as the paper's derivation does.
+
+A barrier's own jet (h, ḣ, …, h^(δ−1); h^(δ) = drift + gain·u) is then computed by one generic code path:
+truncated Taylor-series arithmetic.  A jet is turned into Taylor coefficients c_k = s^(k)/k!, the series
+w = (s − c)/p is raised to the power r by repeated squaring (series products truncated at order δ), the
+powers are summed into h = 1 − Σ w_i^r (eq:barrier-region), and the coefficients are turned back into
+derivatives h^(k) = k!·c_k.  Only the order-δ coefficient of any series depends on u, and in a product
+truncated at order δ it can only meet an order-0 coefficient, so every product stays exactly affine in u.
+This serves every row of the design table (eq:z-barrier, eq:zdz-barrier, eq:xy-barrier, eq:dxy-barrier),
+any even r and any number of axes, with no hand-expanded formula; the tests check it against sympy.
+
+ECBF (paper Def. 2, eq:ecbf)
+----------------------------
+With gains K = (k0, …, k_{δ−1}) from poles λ_1..λ_δ > 0 by s^δ + k_{δ−1}s^{δ−1} + … + k0 = Π(s + λ_i),
+the constraint is  h^(δ) + Σ k_i h^(i) ≥ 0,  returned as ``a·u + b ≥ 0`` (a = ∂h^(δ)/∂u = L_g L_f^(δ−1) h,
+b = L_f^δ h + Σ k_i h^(i)).  Pole order: ``poles[0]`` is λ_1, applied first to h itself:
+h_0 = h,  h_{i+1} = ḣ_i + λ_{i+1} h_i, so h_δ = a·u + b.  The set where h_0, …, h_{δ−1} are all ≥ 0 is the
+one the ECBF keeps forward invariant (h ≥ 0 alone is not enough for δ > 1); which set that is depends on the
+order of distinct poles, hence the fixed convention.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+from mavlink_msgs.profile import RELATIVE_DEGREE
+from mavlink_msgs.scenario import BARRIER_STATES, BarrierConfig
+
+from .state import Model, VehicleState
+
+__all__ = [
+    "Jet", "Constraint", "KINDS", "INPUT_DIM",
+    "altitude_jet", "lateral_jet", "tilt_jet", "rectellipse_jet",
+    "barrier_jet", "barrier_value", "barrier_constraint",
+    "ecbf_gains", "check_hurwitz", "ecbf_chain",
+]
+
+
+# --------------------------------------------------------------------------------------------------
+# Jets
+
+
+@dataclass(frozen=True, slots=True)
+class Jet:
+    """Time derivatives of a signal s of relative degree δ = len(derivs) w.r.t. an input u ∈ R^m.
+
+    ``derivs`` = (s, ṡ, …, s^(δ−1)), functions of the state alone; ``s^(δ) = drift + gain·u``.
+    A signal whose δ-th derivative does not involve u has ``gain`` all zeros.
+    """
+
+    derivs: tuple[float, ...]
+    drift: float
+    gain: tuple[float, ...]
+
+    @property
+    def degree(self) -> int:
+        return len(self.derivs)
+
+    def top(self, u: Sequence[float]) -> float:
+        """s^(δ) at input u."""
+        if len(u) != len(self.gain):
+            raise ValueError(f"input has {len(u)} components, the jet expects {len(self.gain)}")
+        return self.drift + sum(g * x for g, x in zip(self.gain, u))
+
+
+def _from_chain(vals: Sequence[float], drift: float, gain: tuple[float, ...], order: int, degree: int) -> Jet:
+    """Jet of d^order s/dt^order truncated at ``degree``, from s's full chain.
+
+    ``vals`` = (s, ṡ, …, s^(n−1)) input-free and s^(n) = drift + gain·u (n = len(vals)).  The signal
+    s^(order) has relative degree n − order; a barrier of lower degree δ sees its δ-th derivative as an
+    input-free value (gain 0), e.g. z in the combined (z, ż) barrier (eq:zdz-barrier, δ = 1).
+    """
+    n = len(vals)
+    if degree < 1 or order < 0 or order + degree > n:
+        raise ValueError(f"derivative {order} of a signal of relative degree {n} has no jet of degree {degree}")
+    derivs = tuple(vals[order:order + degree])
+    if order + degree == n:
+        return Jet(derivs, drift, gain)
+    return Jet(derivs, vals[order + degree], (0.0,) * len(gain))
+
+
+def altitude_jet(state: VehicleState, model: Model, order: int = 0, degree: int | None = None) -> Jet:
+    """Jet of z (order 0) or ż (order 1) w.r.t. the thrust F (m = 1); degree defaults to 2 − order.
+
+    eq:lin_accel: z̈ = g − (R33/m)·F, so z has relative degree 2 and ż relative degree 1.
+    """
+    _check_state(state)
+    _check_model(model)
+    vals = (state.pos[2], state.vel[2])
+    return _from_chain(vals, model.gravity, (-state.R[2][2] / model.mass,), order,
+                       2 - order if degree is None else degree)
+
+
+def _omega_dot_drift(state: VehicleState, model: Model) -> tuple[float, float]:
+    """(ṗ, q̇) at τ = 0.  eq:omega_accel: Ω̇ = I⁻¹(τ − Ω × IΩ) with principal I."""
+    p, q, r = state.omega
+    ix, iy, iz = model.inertia
+    # Ω × IΩ = ((Iz − Iy) q r, (Ix − Iz) r p, (Iy − Ix) p q)
+    return (-(iz - iy) * q * r / ix, -(ix - iz) * r * p / iy)
+
+
+def _column3(state: VehicleState, model: Model, i: int) -> tuple[float, float, float, tuple[float, float]]:
+    """(R_i3, Ṙ_i3, drift of R̈_i3, ∂R̈_i3/∂(τx, τy)) for row i of R.
+
+    eq:Rdot: Ṙ = R[Ω]×; column 3 of [Ω]× is (q, −p, 0), so Ṙ_i3 = R_i1 q − R_i2 p (design §3: B·[p q]ᵀ).
+    Differentiating again: R̈ = Ṙ[Ω]× + R[Ω̇]× = R[Ω]×² + R[Ω̇]×; column 3 of [Ω]×² is Ω × (q, −p, 0)
+    = (r p, r q, −(p² + q²)), column 3 of [Ω̇]× is (q̇, −ṗ, 0), and eq:omega_accel gives
+    ṗ = ṗ₀ + τx/Ix, q̇ = q̇₀ + τy/Iy.  τz only drives ṙ, which is absent from column 3.
+    """
+    p, q, r = state.omega
+    ri1, ri2, ri3 = state.R[i]
+    ix, iy, _ = model.inertia
+    pd0, qd0 = _omega_dot_drift(state, model)
+    d1 = ri1 * q - ri2 * p
+    d2 = ri1 * (r * p + qd0) + ri2 * (r * q - pd0) - ri3 * (p * p + q * q)
+    return ri3, d1, d2, (-ri2 / ix, ri1 / iy)
+
+
+def lateral_jet(state: VehicleState, model: Model, F: float, axis: int, order: int = 0,
+                degree: int | None = None) -> Jet:
+    """Jet of x/y (axis 0/1; order 0) or ẋ/ẏ (order 1) w.r.t. (τx, τy) at constant thrust F (Ḟ = 0).
+
+    eq:lin_accel: ẍ_i = −(F/m) R_i3, so x⃛_i = −(F/m) Ṙ_i3 and x⁗_i = −(F/m) R̈_i3 (eq:Rdot, eq:omega_accel):
+    x, y have relative degree 4 and ẋ, ẏ relative degree 3.  Degree defaults to 4 − order.
+    """
+    if axis not in (0, 1):
+        raise ValueError(f"lateral axis must be 0 (x) or 1 (y), got {axis!r}")
+    _check_state(state)
+    _check_model(model)
+    _check_finite("thrust F", (F,))
+    k = -F / model.mass
+    r3, d1, d2, g = _column3(state, model, axis)
+    vals = (state.pos[axis], state.vel[axis], k * r3, k * d1)
+    return _from_chain(vals, k * d2, (k * g[0], k * g[1]), order, 4 - order if degree is None else degree)
+
+
+def tilt_jet(state: VehicleState, model: Model) -> Jet:
+    """Jet of R33 (= cos of the tilt angle between body z and world z) w.r.t. (τx, τy); δ = 2."""
+    _check_state(state)
+    _check_model(model)
+    r33, d1, d2, g = _column3(state, model, 2)
+    return Jet((r33, d1), d2, g)
+
+
+# --------------------------------------------------------------------------------------------------
+# Truncated Taylor-series arithmetic (the generic barrier)
+#
+# A series of order δ is (c, g): c = (c_0, …, c_δ) constants, g = ∂c_δ/∂u.  Only c_δ depends on u.
+
+
+def _series(jet: Jet) -> tuple[list[float], tuple[float, ...]]:
+    """Taylor coefficients c_k = s^(k)/k! (the k! matters: products of series are Cauchy products)."""
+    d = jet.degree
+    c = [v / math.factorial(k) for k, v in enumerate(jet.derivs)]
+    f = math.factorial(d)
+    c.append(jet.drift / f)
+    return c, tuple(x / f for x in jet.gain)
+
+
+def _mul(x: tuple[list[float], tuple[float, ...]], y: tuple[list[float], tuple[float, ...]]):
+    """Cauchy product truncated at order δ.  Its order-δ coefficient Σ_i x_i y_{δ−i} depends on u only
+    through x_0·y_δ and x_δ·y_0 (δ ≥ 1), so the result is again affine in u with gain x_0 g_y + y_0 g_x."""
+    xc, xg = x
+    yc, yg = y
+    n = len(xc)
+    c = [math.fsum(xc[i] * yc[k - i] for i in range(k + 1)) for k in range(n)]
+    g = tuple(xc[0] * b + yc[0] * a for a, b in zip(xg, yg))
+    return c, g
+
+
+def _pow(x, r: int):
+    """x^r (r ≥ 1) by repeated squaring of truncated series."""
+    result = None
+    base = x
+    while True:
+        if r & 1:
+            result = base if result is None else _mul(result, base)
+        r >>= 1
+        if not r:
+            return result
+        base = _mul(base, base)
+
+
+def rectellipse_jet(jets: Sequence[Jet], centers: Sequence[float], limits: Sequence[float], r: int) -> Jet:
+    """Jet of h = 1 − Σ_i ((s_i − c_i)/p_i)^r (eq:barrier-region, with the minus sign on every term) from the
+    jets of its signals s_i (all of the same degree δ and input dimension m)."""
+    if not jets or not (len(jets) == len(centers) == len(limits)):
+        raise ValueError("rectellipse: need as many centres and limits as signals (at least one)")
+    _check_r(r)
+    d = jets[0].degree
+    m = len(jets[0].gain)
+    if any(j.degree != d or len(j.gain) != m for j in jets):
+        raise ValueError("rectellipse: every signal's jet must have the same degree and input dimension")
+    total = [0.0] * (d + 1)
+    tgain = [0.0] * m
+    for jet, c, p in zip(jets, centers, limits):
+        sc, sg = _series(jet)
+        w = ([(sc[0] - c) / p] + [v / p for v in sc[1:]], tuple(g / p for g in sg))   # w = (s − c)/p
+        wc, wg = _pow(w, r)
+        total = [t + v for t, v in zip(total, wc)]
+        tgain = [t + g for t, g in zip(tgain, wg)]
+    hc = [1.0 - total[0]] + [-v for v in total[1:]]
+    derivs = tuple(math.factorial(k) * hc[k] for k in range(d))
+    f = math.factorial(d)
+    return Jet(derivs, f * hc[d], tuple(-f * g for g in tgain))
+
+
+# --------------------------------------------------------------------------------------------------
+# Barrier kinds
+
+# kind -> (domain, signal orders): altitude signals are z (order 0) and ż (order 1) with input F;
+# lateral signals are (x, y) or (ẋ, ẏ) with input (τx, τy); tilt is R33 with input (τx, τy).
+KINDS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "altitude_position": ("altitude", (0,)),       # eq:z-barrier, δ = 2
+    "altitude_velocity": ("altitude", (1,)),       # h(ż), δ = 1
+    "altitude_combined": ("altitude", (0, 1)),     # eq:zdz-barrier (z, ż), δ = 1
+    "lateral_position": ("lateral", (0, 0)),       # eq:xy-barrier (x, y), δ = 4
+    "lateral_velocity": ("lateral", (1, 1)),       # eq:dxy-barrier (ẋ, ẏ), δ = 3
+    "tilt": ("tilt", ()),                          # h = R33 − cos θ_max, δ = 2 (quadsafe's addition)
+}
+INPUT_DIM = {"altitude": 1, "lateral": 2, "tilt": 2}   # u = (F,) or (τx, τy)
+
+
+def _check_finite(name: str, values) -> None:
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+        raise ValueError(f"{name} must be finite numbers, got {tuple(values)!r}")
+
+
+def _check_state(state: VehicleState) -> None:
+    _check_finite("state position", state.pos)
+    _check_finite("state velocity", state.vel)
+    _check_finite("state rotation R", [v for row in state.R for v in row])
+    _check_finite("state body rates", state.omega)
+    if len(state.pos) != 3 or len(state.vel) != 3 or len(state.omega) != 3 or len(state.R) != 3 \
+            or any(len(row) != 3 for row in state.R):
+        raise ValueError("state: pos, vel, omega must be 3-vectors and R a 3×3 matrix")
+
+
+def _check_model(model: Model) -> None:
+    _check_finite("model", (model.mass, model.gravity, *model.inertia))
+    if not (model.mass > 0 and len(model.inertia) == 3 and all(i > 0 for i in model.inertia)):
+        raise ValueError(f"model: mass and inertia must be > 0, got mass={model.mass!r}, inertia={model.inertia!r}")
+
+
+def _check_r(r) -> None:
+    if not isinstance(r, int) or isinstance(r, bool) or r < 2 or r % 2:
+        raise ValueError(f"barrier exponent r must be an even integer >= 2, got {r!r}")
+
+
+def _check_config(cfg: BarrierConfig) -> tuple[str, tuple[int, ...]]:
+    if cfg.kind not in KINDS:
+        raise ValueError(f"barrier kind {cfg.kind!r} unknown; expected one of {sorted(KINDS)}")
+    n = BARRIER_STATES[cfg.kind]
+    if len(cfg.center) != n or len(cfg.limit) != n:
+        raise ValueError(f"{cfg.kind}: centre and limit need {n} value(s) each, got {cfg.center!r}, {cfg.limit!r}")
+    _check_finite(f"{cfg.kind} centre", cfg.center)
+    _check_finite(f"{cfg.kind} limit", cfg.limit)
+    if not all(p > 0 for p in cfg.limit):
+        raise ValueError(f"{cfg.kind}: limits must be > 0, got {cfg.limit!r}")
+    if cfg.kind == "tilt":
+        if not cfg.limit[0] < math.pi:
+            raise ValueError(f"tilt: limit θ_max must be in (0, π) rad, got {cfg.limit[0]!r}")
+    else:
+        _check_r(cfg.r)
+    return KINDS[cfg.kind]
+
+
+def barrier_jet(cfg: BarrierConfig, state: VehicleState, model: Model, F: float | None = None) -> Jet:
+    """The barrier's jet: (h, ḣ, …, h^(δ−1)) and h^(δ) = drift + gain·u, δ = RELATIVE_DEGREE[kind].
+
+    Altitude kinds: u = (F,), and ``F`` must be None (it is the input).  Lateral kinds and tilt:
+    u = (τx, τy), and ``F`` (the thrust QP's F*) is required.  ``cfg.enabled`` is the caller's business.
+    """
+    domain, orders = _check_config(cfg)
+    delta = RELATIVE_DEGREE[cfg.kind]
+    if domain == "altitude":
+        if F is not None:
+            raise ValueError(f"{cfg.kind}: thrust is this barrier's input; pass F=None")
+        jets = [altitude_jet(state, model, o, delta) for o in orders]
+    else:
+        if F is None:
+            raise ValueError(f"{cfg.kind}: the torque-level barriers need the thrust F (= F* of the thrust QP)")
+        _check_finite("thrust F", (F,))
+        if domain == "tilt":
+            # h = R33 − cos θ_max: linear in R33, so h's jet is R33's shifted by a constant.
+            j = tilt_jet(state, model)
+            return Jet((j.derivs[0] - math.cos(cfg.limit[0]),) + j.derivs[1:], j.drift, j.gain)
+        jets = [lateral_jet(state, model, F, axis, o, delta) for axis, o in enumerate(orders)]
+    return rectellipse_jet(jets, cfg.center, cfg.limit, cfg.r)
+
+
+def barrier_value(cfg: BarrierConfig, state: VehicleState) -> float:
+    """h on a state, directly from its definition (for truth checks and logs); h ≥ 0 is the safe set."""
+    domain, orders = _check_config(cfg)
+    _check_state(state)
+    if domain == "tilt":
+        return state.R[2][2] - math.cos(cfg.limit[0])
+    if domain == "altitude":
+        sig = [(state.pos, state.vel)[o][2] for o in orders]
+    else:
+        sig = [(state.pos, state.vel)[o][axis] for axis, o in enumerate(orders)]
+    return 1.0 - math.fsum(((s - c) / p) ** cfg.r for s, c, p in zip(sig, cfg.center, cfg.limit))
+
+
+# --------------------------------------------------------------------------------------------------
+# ECBF (paper Def. 2, eq:ecbf)
+
+
+def _check_poles(poles) -> tuple[float, ...]:
+    poles = tuple(poles)
+    if not poles:
+        raise ValueError("ECBF: need at least one pole")
+    _check_finite("ECBF poles", poles)
+    if not all(p > 0 for p in poles):
+        raise ValueError(f"ECBF poles must be real and > 0 (roots −λ_i in the open left half-plane), got {poles!r}")
+    return tuple(float(p) for p in poles)
+
+
+def ecbf_gains(poles: Sequence[float]) -> tuple[float, ...]:
+    """K = (k0, …, k_{δ−1}) with s^δ + k_{δ−1}s^{δ−1} + … + k0 = Π(s + λ_i) (pole placement, paper Def. 2)."""
+    poles = _check_poles(poles)
+    c = [1.0]                       # ascending coefficients of the product so far
+    for lam in poles:
+        c = [lam * c[0]] + [lam * c[k] + c[k - 1] for k in range(1, len(c))] + [c[-1]]
+    return tuple(c[:-1])
+
+
+def check_hurwitz(gains: Sequence[float]) -> None:
+    """Raise ValueError unless s^δ + k_{δ−1}s^{δ−1} + … + k0 (gains = (k0, …, k_{δ−1})) is Hurwitz.
+
+    Routh–Hurwitz: all roots are in the open left half-plane iff every entry of the Routh array's first
+    column is > 0 (the leading coefficient is 1).  A zero entry means roots on or right of the imaginary axis.
+    """
+    gains = tuple(gains)
+    if not gains:
+        raise ValueError("ECBF gains: need at least one")
+    _check_finite("ECBF gains", gains)
+    desc = [1.0] + [float(k) for k in reversed(gains)]      # s^δ, s^{δ−1}, …, s^0
+    n = len(desc) - 1
+    width = n // 2 + 1
+    rows = [desc[0::2] + [0.0] * (width - len(desc[0::2])), desc[1::2] + [0.0] * (width - len(desc[1::2]))]
+    for _ in range(n - 1):
+        a, b = rows[-2], rows[-1]
+        if not b[0] > 0:
+            break
+        rows.append([(b[0] * a[j + 1] - a[0] * b[j + 1]) / b[0] for j in range(width - 1)] + [0.0])
+    first = [row[0] for row in rows[:n + 1]]
+    if len(first) < n + 1 or not all(v > 0 for v in first):
+        raise ValueError(f"ECBF gains K={list(gains)} are not Hurwitz: the Routh array's first column of "
+                         f"s^{n} + … + k0 is {first} (all {n + 1} entries must be > 0); the ECBF would not make "
+                         f"the safe set forward invariant (paper Def. 2). Choose poles λ_i > 0 instead.")
+
+
+def ecbf_chain(derivs: Sequence[float], poles: Sequence[float]) -> tuple[float, ...]:
+    """h_0 = h, h_{i+1} = ḣ_i + λ_{i+1} h_i for i < δ − 1, from derivs = (h, …, h^(δ−1)); poles[0] = λ_1.
+
+    h_i = Π_{k ≤ i}(d/dt + λ_k) h involves h^(0..i) only, so h_0..h_{δ−1} are input-free; h_δ is the ECBF
+    constraint a·u + b.  Forward invariance (paper Def. 2) holds on {h_i ≥ 0 for every i < δ}.
+    """
+    poles = _check_poles(poles)
+    if len(poles) != len(derivs):
+        raise ValueError(f"ECBF chain: {len(poles)} poles for relative degree {len(derivs)}")
+    c = [1.0]                       # h_i = Σ_j c[j] h^(j)
+    out = []
+    for i in range(len(derivs)):
+        out.append(math.fsum(cj * dj for cj, dj in zip(c, derivs)))
+        lam = poles[i]
+        c = [lam * c[0]] + [lam * c[k] + c[k - 1] for k in range(1, len(c))] + [c[-1]]
+    return tuple(out)
+
+
+@dataclass(frozen=True, slots=True)
+class Constraint:
+    """The ECBF constraint of one barrier as ``a·u + b ≥ 0`` on the QP input u (paper eq:ecbf).
+
+    u = (F,) for altitude kinds (thrust QP), u = (τx, τy) for lateral kinds and tilt (torque QP).
+    """
+
+    name: str                    # barrier kind
+    a: tuple[float, ...]         # ∂h^(δ)/∂u = L_g L_f^(δ−1) h
+    b: float                     # L_f^δ h + Σ k_i h^(i)
+    h: float                     # barrier value now (≥ 0 inside the safe set)
+    derivs: tuple[float, ...]    # h, ḣ, …, h^(δ−1): input-free
+    chain: tuple[float, ...]     # ECBF chain h_0..h_{δ−1} (() when built from raw gains)
+    drift: float                 # L_f^δ h: h^(δ) = drift + a·u
+    gains: tuple[float, ...]     # K = (k0, …, k_{δ−1})
+
+    @property
+    def degree(self) -> int:
+        return len(self.derivs)
+
+    def hdelta(self, u: Sequence[float]) -> float:
+        """h^(δ) at input u."""
+        if len(u) != len(self.a):
+            raise ValueError(f"{self.name}: input has {len(u)} components, expected {len(self.a)}")
+        return self.drift + sum(x * y for x, y in zip(self.a, u))
+
+    def value(self, u: Sequence[float]) -> float:
+        """The ECBF left-hand side h^(δ) + Σ k_i h^(i) = a·u + b = h_δ at input u (must be ≥ 0)."""
+        return self.hdelta(u) - self.drift + self.b
+
+
+def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state: VehicleState, model: Model,
+                       F: float | None = None, *, gains: Sequence[float] | None = None) -> Constraint:
+    """The ECBF constraint of barrier ``cfg`` at ``state``.
+
+    ``poles`` (λ_1..λ_δ > 0, poles[0] applied first, see ``ecbf_chain``); None means ``cfg.poles``.  Instead,
+    raw ``gains`` K = (k0..k_{δ−1}) may be given (poles=None); they are checked with ``check_hurwitz`` and the
+    chain is then left empty.  ``F``: None for altitude kinds (F is their input), the thrust F* otherwise.
+    """
+    jet = barrier_jet(cfg, state, model, F)
+    delta = jet.degree
+    if gains is not None:
+        if poles is not None:
+            raise ValueError(f"{cfg.kind}: give ECBF poles or gains, not both")
+        gains = tuple(float(k) for k in gains)
+        if len(gains) != delta:
+            raise ValueError(f"{cfg.kind}: relative degree {delta} needs {delta} ECBF gains, got {len(gains)}")
+        check_hurwitz(gains)
+        chain: tuple[float, ...] = ()
+    else:
+        poles = cfg.poles if poles is None else poles
+        if poles is None:
+            raise ValueError(f"{cfg.kind}: no ECBF poles given (and none in the barrier's configuration)")
+        poles = _check_poles(poles)
+        if len(poles) != delta:
+            raise ValueError(f"{cfg.kind}: relative degree {delta} needs {delta} ECBF poles, got {len(poles)}")
+        gains = ecbf_gains(poles)
+        chain = ecbf_chain(jet.derivs, poles)
+    b = jet.drift + math.fsum(k * d for k, d in zip(gains, jet.derivs))
+    return Constraint(cfg.kind, jet.gain, b, jet.derivs[0], jet.derivs, chain, jet.drift, gains)
