@@ -1,0 +1,408 @@
+"""The MAVLink shell around the simulated vehicle: links, message handling, telemetry and the clock.
+
+It speaks as system 1, component 1 (an autopilot: MAVSDK discovers a vehicle by a HEARTBEAT from
+component 1, /work/shared/peers.md) and sends everything to every link.
+
+Handled: COMMAND_LONG / COMMAND_INT — 400 arm/disarm, 176 DO_SET_MODE, 511 SET_MESSAGE_INTERVAL,
+512 REQUEST_MESSAGE, 520 REQUEST_AUTOPILOT_CAPABILITIES; anything else is ACKed UNSUPPORTED —
+SET_MODE, SET_ATTITUDE_TARGET.  Messages addressed to another system or component are ignored and
+counted.  Bad input (garbage, CRC errors, truncated frames, unknown ids — counted by the link —,
+non-finite or out-of-range fields, invalid type_masks) never stops the plant: it is counted,
+rejected setpoints are never applied, and a rate-limited STATUSTEXT (and a stderr line) says so.
+
+Clock (design.md §5), timestamps always sim time:
+* real time: the sim follows the wall clock × ``speed``; inputs are polled between ticks.
+* lockstep: sim time starts with the first valid SET_ATTITUDE_TARGET.  After publishing tick k
+  (stamped t_k) the plant waits for a SET_ATTITUDE_TARGET with time_boot_ms ≥ t_k (the answer to
+  tick k) or ``lockstep_timeout`` wall seconds, applies the newest answer and steps to t_{k+1}.
+  Setpoints stamped before t_k that arrive meanwhile are stale and dropped (determinism).  While
+  waiting it re-sends tick k's telemetry every 0.2 s wall and a HEARTBEAT every 1 s wall, and keeps
+  answering commands.  Scheduled HEARTBEAT and SYS_STATUS follow sim time in both modes.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+
+from mavlink_msgs.dialect import mavlink
+from mavlink_msgs.link import Link, wait_any
+from mavlink_msgs.messages import AttitudeTarget, command_ack, heartbeat, nonfinite_fields, statustext
+
+SYSTEM_ID = 1
+COMPONENT_ID = 1
+FORCE_DISARM_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces (PX4, ArduPilot)
+RESEND_S = 0.2                      # lockstep: re-send the waiting tick's telemetry (wall s)
+KEEPALIVE_S = 1.0                   # lockstep: HEARTBEAT while sim time stands still (wall s)
+REPORT_S = 2.0                      # bad-input summary at most this often (wall s)
+REJECT_TEXT_S = 1.0                 # one STATUSTEXT per rejection reason kind at most this often
+
+MSG_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+MSG_SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
+MSG_ATTITUDE = mavlink.MAVLINK_MSG_ID_ATTITUDE
+MSG_ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+MSG_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+MSG_EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+MSG_AUTOPILOT_VERSION = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+
+# Streams in the order they go out within a tick; LOCAL_POSITION_NED closes a tick's telemetry.
+# Default interval in seconds; None = every tick (--rate-hz); 0 = off until requested.
+STREAMS = (
+    (MSG_HEARTBEAT, 1.0),
+    (MSG_SYS_STATUS, 1.0),
+    (MSG_EXTENDED_SYS_STATE, 0),
+    (MSG_ATTITUDE, None),
+    (MSG_ATTITUDE_QUATERNION, None),
+    (MSG_LOCAL_POSITION_NED, None),
+)
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
+
+
+@dataclass
+class Counters:
+    """What the plant ignored, and why (reported by STATUSTEXT, stderr and SYS_STATUS)."""
+    rejected_setpoints: int = 0        # SET_ATTITUDE_TARGET that failed validate(): never applied
+    rejected_commands: int = 0         # COMMAND_* with non-finite or meaningless parameters
+    foreign: int = 0                   # addressed to another system/component
+    stale_setpoints: int = 0           # lockstep: stamped before the tick being answered
+    lockstep_timeouts: int = 0
+    overruns: int = 0                  # real time: the sim fell behind and skipped ahead
+    unhandled: dict = field(default_factory=dict)   # decoded messages we do not act on, by type
+
+    def summary(self, links) -> str:
+        bad = sum(l.stats.bad_data for l in links)
+        trunc = sum(l.stats.truncated for l in links)
+        unh = sum(self.unhandled.values())
+        return (f"bad frames {bad}, truncated {trunc}, rejected setpoints {self.rejected_setpoints}, "
+                f"rejected commands {self.rejected_commands}, for other ids {self.foreign}, "
+                f"stale {self.stale_setpoints}, lockstep timeouts {self.lockstep_timeouts}, "
+                f"unhandled msgs {unh}")
+
+
+class Node:
+    def __init__(self, vehicle, links: list[Link], *, lockstep: bool = False, lockstep_timeout: float = 1.0,
+                 speed: float = 1.0, duration: float | None = None, truth=None, log=sys.stderr):
+        self.v = vehicle
+        self.links = links
+        self.lockstep = lockstep
+        self.lockstep_timeout = lockstep_timeout
+        self.speed = speed
+        self.duration = duration
+        self.truth = truth
+        self.log = log
+        self.counters = Counters()
+        self.intervals: dict[int, int] = {}      # msg id -> ticks between sends (0 = off)
+        self.next_due: dict[int, int] = {}
+        for mid, _ in STREAMS:
+            self._set_interval(mid, None)
+        self._stop = False
+        self._last_report = 0.0
+        self._reported = self.counters.summary(links)    # report only once something happened
+        self._reject_text_at: dict[str, float] = {}
+        self.sent_ticks = 0
+        self._meas_tick = -1
+        self._meas = None
+
+    # -- output ----------------------------------------------------------------------------
+    def send(self, msg) -> None:
+        for link in self.links:
+            link.send(msg)
+
+    def say(self, severity: int, text: str) -> None:
+        for m in statustext(severity, text):
+            self.send(m)
+        print(f"quad-plant t={self.v.t:.3f}: {text}", file=self.log, flush=True)
+
+    def _reject(self, kind: str, reason: str) -> None:
+        now = time.monotonic()
+        if now - self._reject_text_at.get(kind, -1e9) >= REJECT_TEXT_S:
+            self._reject_text_at[kind] = now
+            self.say(mavlink.MAV_SEVERITY_WARNING, f"rejected {kind}: {reason}")
+
+    def report(self, force: bool = False) -> None:
+        """The bad-input summary, when it changed, at most every REPORT_S wall seconds."""
+        now = time.monotonic()
+        if not force and now - self._last_report < REPORT_S:
+            return
+        self._last_report = now
+        text = self.counters.summary(self.links)
+        if text != self._reported:
+            self._reported = text
+            self.say(mavlink.MAV_SEVERITY_NOTICE, "input: " + text)
+
+    # -- telemetry -----------------------------------------------------------------------
+    def _default_ticks(self, mid: int) -> int:
+        default = dict(STREAMS)[mid]
+        if default is None:
+            return 1
+        return max(1, round(default * self.v.rate_hz)) if default > 0 else 0
+
+    def _set_interval(self, mid: int, interval_us: float | None) -> None:
+        """SET_MESSAGE_INTERVAL semantics: None/0 default, -1 off, else µs (capped at the tick rate)."""
+        if interval_us is None or interval_us == 0:
+            n = self._default_ticks(mid)
+        elif interval_us < 0:
+            n = 0
+        else:
+            n = max(1, round(interval_us * 1e-6 * self.v.rate_hz))
+        self.intervals[mid] = n
+        self.next_due[mid] = self.v.ticks
+
+    def build(self, mid: int):
+        """The message ``mid`` now (noisy telemetry), or None if we cannot produce it."""
+        v, ap, ms = self.v, self.v.autopilot, self.v.time_ms
+        if mid == MSG_HEARTBEAT:
+            status = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
+            return heartbeat(mavlink.MAV_TYPE_QUADROTOR, ap.dialect.autopilot, ap.base_mode, ap.custom_mode, status)
+        if mid == MSG_SYS_STATUS:
+            c = self.counters
+            bad = sum(l.stats.bad_data + l.stats.truncated for l in self.links)
+            sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                       | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION)
+            # errors_comm: bad frames; errors_count1: rejected setpoints; errors_count2: other-id messages.
+            return mavlink.MAVLink_sys_status_message(sensors, sensors, sensors, 0, 16800, -1, -1, 0,
+                                                      min(bad, 65535), min(c.rejected_setpoints, 65535),
+                                                      min(c.foreign, 65535), 0, 0)
+        if mid == MSG_EXTENDED_SYS_STATE:
+            landed = mavlink.MAV_LANDED_STATE_ON_GROUND if v.on_ground else mavlink.MAV_LANDED_STATE_IN_AIR
+            return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_MC, landed)
+        if mid == MSG_AUTOPILOT_VERSION:
+            return mavlink.MAVLink_autopilot_version_message(CAPABILITIES, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                             0, 0, 0)
+        if mid in (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED):
+            m = self._measurement()
+            if mid == MSG_ATTITUDE:
+                return mavlink.MAVLink_attitude_message(ms, *m.euler, *m.rates)
+            if mid == MSG_ATTITUDE_QUATERNION:
+                return mavlink.MAVLink_attitude_quaternion_message(ms, *m.quat, *m.rates)
+            return mavlink.MAVLink_local_position_ned_message(ms, *m.position, *m.velocity)
+        return None
+
+    def _measurement(self):
+        # One noisy measurement per tick, shared by the tick's messages (drawn once: deterministic).
+        if self._meas_tick != self.v.steps:
+            self._meas = self.v.sensors.measure(self.v.state)
+            self._meas_tick = self.v.steps
+        return self._meas
+
+    def publish_tick(self) -> None:
+        """Send the streams due at this tick and write the truth row."""
+        k = self.v.ticks
+        for mid, _ in STREAMS:
+            n = self.intervals[mid]
+            if n and k >= self.next_due[mid]:
+                self.next_due[mid] = k + n
+                self.send(self.build(mid))
+        if self.truth is not None:
+            F, tau = self.v.applied
+            self.truth.write(self.v.t, self.v.state, F, tau, self.v.last_command())
+        self.sent_ticks += 1
+
+    def resend_tick(self) -> None:
+        """Lockstep: the waiting tick's telemetry again (same values, same stamps)."""
+        for mid in (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED):
+            if self.intervals[mid]:
+                self.send(self.build(mid))
+
+    # -- input ---------------------------------------------------------------------------
+    def _for_us(self, msg) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts in (0, SYSTEM_ID) and tc in (0, COMPONENT_ID):
+            return True
+        self.counters.foreign += 1
+        return False
+
+    def poll(self) -> list[AttitudeTarget]:
+        """Handle everything pending; return the valid setpoints addressed to us, oldest first."""
+        out = []
+        for link in self.links:
+            for rx in link.recv():
+                sp = self.handle(rx.msg)
+                if sp is not None:
+                    out.append(sp)
+        return out
+
+    def handle(self, msg) -> AttitudeTarget | None:
+        t = msg.get_type()
+        if t == "SET_ATTITUDE_TARGET":
+            if not self._for_us(msg):
+                return None
+            sp = AttitudeTarget.from_msg(msg)
+            why = sp.validate(all_or_no_rates=self.v.autopilot.dialect.name == "ardupilot")
+            if why is not None:
+                self.counters.rejected_setpoints += 1
+                self._reject("setpoint", why)
+                return None
+            return sp
+        if t in ("COMMAND_LONG", "COMMAND_INT"):
+            if self._for_us(msg):
+                self._command(msg)
+            return None
+        if t == "SET_MODE":
+            if msg.target_system in (0, SYSTEM_ID):
+                self._set_mode(msg.get_srcSystem(), msg.get_srcComponent(), 11, msg.base_mode, msg.custom_mode)
+            else:
+                self.counters.foreign += 1
+            return None
+        if t != "HEARTBEAT":
+            self.counters.unhandled[t] = self.counters.unhandled.get(t, 0) + 1
+        return None
+
+    def _ack(self, command: int, result: int, src_sys: int, src_comp: int) -> None:
+        self.send(command_ack(command, result, src_sys, src_comp))
+
+    def _set_mode(self, src_sys, src_comp, command, base_mode, custom_mode) -> None:
+        if not int(base_mode) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self._ack(command, mavlink.MAV_RESULT_DENIED, src_sys, src_comp)
+            self._reject("command", f"mode change without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (base {base_mode})")
+            return
+        result, why = self.v.autopilot.set_mode(custom_mode, self.v.t)
+        self._ack(command, result, src_sys, src_comp)
+        if why:
+            self.say(mavlink.MAV_SEVERITY_WARNING, why)
+
+    def _command(self, msg) -> None:
+        cmd = msg.command
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        p = (msg.param1, msg.param2, msg.param3, msg.param4)
+        if nonfinite_fields(msg) and cmd in (400, 176, 511, 512, 520):
+            self.counters.rejected_commands += 1
+            self._ack(cmd, mavlink.MAV_RESULT_DENIED, src_sys, src_comp)
+            self._reject("command", f"command {cmd} with non-finite {nonfinite_fields(msg)}")
+            return
+        ap = self.v.autopilot
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] not in (0.0, 1.0):
+                self.counters.rejected_commands += 1
+                self._ack(cmd, mavlink.MAV_RESULT_DENIED, src_sys, src_comp)
+                return
+            was = ap.armed
+            result, why = ap.arm(p[0] == 1.0, p[1] == FORCE_DISARM_MAGIC, self.v.on_ground)
+            self._ack(cmd, result, src_sys, src_comp)
+            if why:
+                self.say(mavlink.MAV_SEVERITY_WARNING, why)
+            elif was != ap.armed:
+                self.say(mavlink.MAV_SEVERITY_INFO, "armed" if ap.armed else "disarmed")
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            self._set_mode(src_sys, src_comp, cmd, p[0], ap.dialect.custom_mode_from_command(p[1], p[2]))
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid = int(p[0])
+            if mid in self.intervals and p[1] >= -1:
+                self._set_interval(mid, p[1])
+                self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED, src_sys, src_comp)
+            else:
+                self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED if p[1] >= -1 else mavlink.MAV_RESULT_DENIED,
+                          src_sys, src_comp)
+        elif cmd in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            mid = MSG_AUTOPILOT_VERSION if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else int(p[0])
+            reply = self.build(mid) if 0 <= mid < 1 << 24 else None
+            self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED if reply else mavlink.MAV_RESULT_UNSUPPORTED,
+                      src_sys, src_comp)
+            if reply is not None:
+                self.send(reply)
+        else:
+            self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED, src_sys, src_comp)
+
+    # -- the clock ----------------------------------------------------------------------
+    def _done(self) -> bool:
+        return self._stop or (self.duration is not None and self.v.t >= self.duration - 1e-12)
+
+    def _tick(self) -> None:
+        msg = self.v.advance_tick()
+        if msg:
+            self.say(mavlink.MAV_SEVERITY_WARNING if "timeout" in msg else mavlink.MAV_SEVERITY_INFO, msg)
+        self.publish_tick()
+
+    def _apply(self, sp: AttitudeTarget) -> None:
+        msg = self.v.autopilot.accept_setpoint(sp, self.v.t)
+        if msg:
+            self.say(mavlink.MAV_SEVERITY_INFO, msg)
+
+    def stop(self, *_) -> None:
+        self._stop = True
+
+    def run(self) -> None:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                signal.signal(sig, self.stop)
+            except ValueError:      # not the main thread (bench runs us in-process)
+                pass
+        wall0 = time.monotonic()
+        try:
+            self.publish_tick()          # tick 0, t = 0
+            if self.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            wall = time.monotonic() - wall0
+            self.report(force=True)
+            print(f"quad-plant: stopped at t={self.v.t:.3f} s sim after {wall:.2f} s wall "
+                  f"({self.v.t / wall if wall > 0 else 0:.1f}x); {self.counters.summary(self.links)}",
+                  file=self.log, flush=True)
+            if self.truth is not None:
+                self.truth.close()
+
+    def _run_realtime(self) -> None:
+        period = 1.0 / self.v.rate_hz
+        wall0, sim0 = time.monotonic(), self.v.t
+        while not self._done():
+            for sp in self.poll():
+                self._apply(sp)
+            target = sim0 + (time.monotonic() - wall0) * self.speed
+            n = 0
+            while self.v.t + period <= target + 1e-9 and n < 10 and not self._done():
+                self._tick()
+                n += 1
+            if target - self.v.t > max(0.5 * self.speed, 0.1):
+                # Fell far behind (e.g. --speed beyond what the CPU gives): drop the backlog.
+                self.counters.overruns += 1
+                wall0, sim0 = time.monotonic(), self.v.t
+            self.report()
+            if n < 10:       # caught up: sleep until the next tick is due, waking for input
+                due = wall0 + (self.v.t + period - sim0) / self.speed
+                wait_any(self.links, max(0.0, due - time.monotonic()))
+
+    def _run_lockstep(self) -> None:
+        first = True
+        while not self._done():
+            answer = self._wait_answer(first)
+            if answer is not None:
+                self._apply(answer)
+                first = False
+            if self._done():
+                break
+            self._tick()
+
+    def _wait_answer(self, first: bool) -> AttitudeTarget | None:
+        """Lockstep: the newest setpoint stamped ≥ the current tick, or None after the timeout."""
+        t_k = self.v.time_ms
+        start = last_resend = last_hb = time.monotonic()
+        while not self._stop:
+            answer = None
+            for sp in self.poll():
+                if sp.time_boot_ms >= t_k:
+                    answer = sp                      # newest wins
+                else:
+                    self.counters.stale_setpoints += 1
+            if answer is not None:
+                return answer
+            now = time.monotonic()
+            if not first and now - start >= self.lockstep_timeout:
+                self.counters.lockstep_timeouts += 1
+                return None
+            if now - last_resend >= RESEND_S:
+                last_resend = now
+                self.resend_tick()
+            if now - last_hb >= KEEPALIVE_S:
+                last_hb = now
+                self.send(self.build(MSG_HEARTBEAT))
+            self.report()
+            deadline = min(last_resend + RESEND_S, last_hb + KEEPALIVE_S)
+            if not first:
+                deadline = min(deadline, start + self.lockstep_timeout)
+            wait_any(self.links, max(0.0, deadline - time.monotonic()))
+        return None

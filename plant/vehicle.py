@@ -1,0 +1,87 @@
+"""The simulated vehicle without I/O: rigid body + actuators + autopilot + wind, stepped in ticks.
+
+Time is an integer count of physics steps (t = n / physics_hz, never accumulated in floating
+point), and a telemetry tick is every ``steps_per_tick`` steps.  Per physics step, in this order:
+the autopilot's demand (rate loop with the true state), actuator saturation, one RK4 step with the
+inputs held (plant/dynamics.py), ground contact.  Setpoints and commands reach the autopilot
+between ticks (plant/node.py), so they take effect at the next tick.
+"""
+from __future__ import annotations
+
+import math
+
+from . import actuators, dynamics
+from .autopilot import Autopilot
+from .sensors import Sensors
+from .wind import Wind
+
+NAN = float("nan")
+
+
+class Vehicle:
+    def __init__(self, profile, initial: dynamics.State, *, physics_hz: float = 1000.0,
+                 rate_hz: float = 250.0, seed: int = 1, noise_scale: float = 1.0, wind: Wind | None = None,
+                 setpoint_timeout: float = 0.5, dialect: str = "px4", airborne: bool | None = None):
+        if not physics_hz > 0 or not rate_hz > 0 or rate_hz > physics_hz:
+            raise ValueError(f"need 0 < rate_hz ({rate_hz}) <= physics_hz ({physics_hz})")
+        self.profile = profile
+        self.physics_hz = float(physics_hz)
+        self.h = 1.0 / self.physics_hz
+        self.steps_per_tick = max(1, round(physics_hz / rate_hz))
+        self.rate_hz = self.physics_hz / self.steps_per_tick      # the rate actually published
+        self.body = dynamics.Body.from_profile(profile)
+        self._k = self.body.constants()
+        self.actuator = actuators.from_profile(profile)
+        self.state = dynamics.ground_contact(initial) if initial.z >= 0.0 else initial
+        if airborne is None:
+            airborne = self.state.z < 0.0
+        self.autopilot = Autopilot(profile, setpoint_timeout=setpoint_timeout, dialect=dialect,
+                                   airborne=airborne)
+        self.sensors = Sensors(profile.noise.scaled(noise_scale), seed)
+        self.wind = wind or Wind()
+        self.steps = 0
+        self.ticks = 0
+        self.applied = (0.0, (0.0, 0.0, 0.0))    # F, τ over the last physics step
+
+    @property
+    def t(self) -> float:
+        return self.steps / self.physics_hz
+
+    @property
+    def time_ms(self) -> int:
+        """time_boot_ms of the current tick (sim time, floored to the millisecond)."""
+        return int((self.steps * 1000) // self.physics_hz)
+
+    @property
+    def on_ground(self) -> bool:
+        return self.state.z >= 0.0
+
+    def step(self) -> None:
+        """One physics step."""
+        F, tau = self.autopilot.demand(self.state)
+        F, tau = self.actuator.apply(F, tau)
+        s = dynamics.rk4_step(self.state, self.h, F, tau, self.wind.current(), self._k)
+        if s.z >= 0.0:
+            s = dynamics.ground_contact(s)
+        self.state = s
+        self.applied = (F, tau)
+        self.steps += 1
+
+    def advance_tick(self) -> str | None:
+        """Step physics to the next telemetry tick; a STATUSTEXT-worthy message if the autopilot has one."""
+        step = self.step
+        for _ in range(self.steps_per_tick):
+            step()
+        self.ticks += 1
+        self.wind.update(self.steps_per_tick * self.h)
+        s = self.state
+        if not all(math.isfinite(v) for v in s):
+            raise FloatingPointError(f"state is not finite at t={self.t}: {s}")
+        return self.autopilot.update(self.t)
+
+    def last_command(self) -> tuple[float, float, float, float]:
+        sp = self.autopilot.setpoint
+        if sp is None:
+            return (NAN, NAN, NAN, NAN)
+        r = sp.commanded_rates()
+        return (sp.thrust if sp.thrust_valid else NAN, r[0], r[1], r[2])
