@@ -179,7 +179,29 @@ def _project2(ux: float, uy: float, rows):
                 best, best_cost, best_mu = p, cost, [(ki, mi), (kj, mj)]
     if best is None:
         return None
+    if min(m for _, m in best_mu) < 0.0:
+        best_mu = _conic_multipliers(ux, uy, best, rows, best_mu)
     return best, best_mu, ncand
+
+
+def _conic_multipliers(ux, uy, p, rows, fallback):
+    """Degenerate vertex (≥ 3 lines through it): the pair that found it may give a μ < 0, yet some pair
+    (or single) of the binding rows gives μ ≥ 0 (KKT holds for linear rows; Carathéodory in 2-D)."""
+    dx, dy = p[0] - ux, p[1] - uy
+    binding = [r for r in rows if abs(r[0][0] * p[0] + r[0][1] * p[1] + r[1]) <= _tol(r[1], p)]
+    for (ax, ay), _, k in binding:          # single row: u − û parallel to ã, pointing along it
+        m = dx * ax + dy * ay
+        if m >= 0.0 and abs(dx * ay - dy * ax) <= REL_TOL * (1.0 + abs(dx) + abs(dy)):
+            return [(k, m)]
+    for ((aix, aiy), _, ki), ((ajx, ajy), _, kj) in itertools.combinations(binding, 2):
+        det = aix * ajy - aiy * ajx
+        if abs(det) <= PARALLEL:
+            continue
+        mi = (dx * ajy - dy * ajx) / det
+        mj = (aix * dy - aiy * dx) / det
+        if mi >= 0.0 and mj >= 0.0:
+            return [(ki, mi), (kj, mj)]
+    return fallback
 
 
 def _project(u0, rows):
@@ -191,23 +213,31 @@ def _project(u0, rows):
 # ----------------------------------------------------------------------------------------------
 # Least common margin t (the policy's LP), exact by vertex enumeration in (u, t).
 
-def _solve_small(M, r):
-    """Gaussian elimination with partial pivoting for the ≤ 3×3 systems of the LP; None if singular."""
-    n = len(r)
-    A = [list(M[i]) + [r[i]] for i in range(n)]
-    for c in range(n):
-        p = max(range(c, n), key=lambda i: abs(A[i][c]))
-        if abs(A[p][c]) <= PARALLEL:
+def _det3(a, b, c):
+    return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+            + a[2] * (b[0] * c[1] - b[1] * c[0]))
+
+
+def _vertex(M, r):
+    """Solve the (n+1)×(n+1) system M·x = r (n ≤ 2) by Cramer's rule; None if (near) singular.
+
+    Rows of M are unit normals lifted by 0 or 1 in t, so |det| is a meaningful scale-free test."""
+    if len(r) == 2:
+        (a, b), (c, d) = M
+        det = a * d - b * c
+        if abs(det) <= PARALLEL:
             return None
-        A[c], A[p] = A[p], A[c]
-        for i in range(c + 1, n):
-            f = A[i][c] / A[c][c]
-            for j in range(c, n + 1):
-                A[i][j] -= f * A[c][j]
-    x = [0.0] * n
-    for i in reversed(range(n)):
-        x[i] = (A[i][n] - sum(A[i][j] * x[j] for j in range(i + 1, n))) / A[i][i]
-    return x
+        return ((r[0] * d - b * r[1]) / det, (a * r[1] - c * r[0]) / det)
+    det = _det3(*M)
+    if abs(det) <= PARALLEL:
+        return None
+    out = []
+    for j in range(3):
+        cj = [list(row) for row in M]
+        for i in range(3):
+            cj[i][j] = r[i]
+        out.append(_det3(*cj) / det)
+    return tuple(out)
 
 
 def _bounded(rows, n) -> bool:
@@ -224,8 +254,10 @@ def _bounded(rows, n) -> bool:
 def _least_margin(hard, soft, n, scale):
     """min t ≥ 0 s.t. hard rows hold and soft rows hold shifted by t; None if hard rows are empty.
 
-    A vertex of {(u, t)} has n + 1 tight rows, at least one soft (a vertex with only hard rows has no
-    t in it).  If the hard rows are unbounded a far box (|u_i| ≤ 1e9·scale) makes the polyhedron pointed.
+    An optimal vertex of {(u, t)} has n + 1 tight rows, at least one soft (a vertex of hard rows only
+    carries no t).  If the hard rows are unbounded a far box (|u_i| ≤ 1e9·scale) makes the polyhedron
+    pointed, so an optimal vertex exists.  Soft rows first: the tuples with a soft row are exactly the
+    combinations whose first index is < len(soft).
     """
     if not soft:
         return 0.0
@@ -236,12 +268,13 @@ def _least_margin(hard, soft, n, scale):
             e = tuple(1.0 if j == i else 0.0 for j in range(n))
             box += [(e, big, -1), (tuple(-x for x in e), big, -1)]
     H = hard + box
-    lifted = [(a + (0.0,), b, False) for a, b, _ in H] + [(a + (1.0,), b, True) for a, b, _ in soft]
+    lifted = [(a + (1.0,), b) for a, b, _ in soft] + [(a + (0.0,), b) for a, b, _ in H]
+    ns = len(soft)
     best = math.inf
     for combo in itertools.combinations(range(len(lifted)), n + 1):
-        if not any(lifted[i][2] for i in combo):
-            continue
-        sol = _solve_small([lifted[i][0] for i in combo], [-lifted[i][1] for i in combo])
+        if combo[0] >= ns:
+            break                                   # combinations are lexicographic: no soft row left
+        sol = _vertex([lifted[i][0] for i in combo], [-lifted[i][1] for i in combo])
         if sol is None or sol[-1] >= best:
             continue
         u, t = sol[:-1], max(sol[-1], 0.0)
@@ -302,7 +335,9 @@ def _solve_exact(u0, cons, safe_default):
         # Inconsistent input set: least inflation of the hard rows, then the point of it closest to
         # the caller's safe default.  Barriers are not enforced, only reported.
         target = u0 if safe_default is None else tuple(float(x) for x in safe_default)
-        sol = _project(target, _shift(hard, t_hard * (1 + 1e-12) + REL_TOL))
+        sol = None
+        for hair in (0.0, REL_TOL * scale, 1e3 * REL_TOL * scale):
+            sol = sol or _project(target, _shift(hard, t_hard + hair))
         relaxed = tuple(sorted({r[2] for r in rows} | bad | ({r[2] for r in hard} if t_hard > 0 else set())))
         return dict(u=sol[0], status="infeasible_inputs", mu=[], cand=sol[2], relaxed=relaxed,
                     margins=((0, t_hard),))
@@ -315,23 +350,36 @@ def _solve_exact(u0, cons, safe_default):
             break
         exact += by_class[c]
         keep += 1
-    # Step 2: relax the remaining classes lexicographically by their least common margin.
-    fixed, margins, relaxed = list(exact), [], set(k for k in bad)
-    for c in classes[keep:]:
-        t = _least_margin(fixed, by_class[c], n, scale)
+    # Steps 2 and 3.  The LP optimum is a vertex computed in floating point, so the set shifted by
+    # exactly t_c can be (by rounding) a hair too small to contain it; then retry with a hair more.
+    for hair in (0.0, REL_TOL * scale, 1e3 * REL_TOL * scale):
+        out = _relax(u0, exact, [(c, by_class[c]) for c in classes[keep:]], n, scale, hair)
+        if out is not None:
+            sol, margins, relaxed = out
+            break
+    else:                    # cannot happen in exact arithmetic; keep the hard rows whatever happens
+        sol, margins, relaxed = _project(u0, hard), (), {r[2] for c in classes[keep:] for r in by_class[c]}
+    return dict(u=sol[0], status="relaxed", mu=[], cand=sol[2], relaxed=tuple(sorted(relaxed | bad)),
+                margins=tuple(margins))
+
+
+def _relax(u0, exact, soft_classes, n, scale, hair):
+    """Step 2 (least common margin per class, lexicographic) and step 3 (exact projection)."""
+    fixed, margins, relaxed = list(exact), [], set()
+    for c, rows in soft_classes:
+        t = _least_margin(fixed, rows, n, scale)
+        if t is None:
+            return None
         if t > 0.0:
             margins.append((c, t))
-            relaxed |= {r[2] for r in by_class[c]}
-            # a hair of extra margin so the (rounded) LP optimum is inside the set for step 3
-            fixed += _shift(by_class[c], t * (1 + 1e-12) + REL_TOL * scale)
+            relaxed |= {r[2] for r in rows}
+            fixed += _shift(rows, t + hair)
         else:
-            fixed += by_class[c]
-    # Step 3: exact projection of û onto what remains.
+            fixed += rows
     sol = _project(u0, fixed)
-    if sol is None:          # cannot happen in exact arithmetic; rounding: keep hard rows only
-        sol = _project(u0, hard)
-    return dict(u=sol[0], status="relaxed", mu=[], cand=sol[2], relaxed=tuple(sorted(relaxed)),
-                margins=tuple(margins))
+    if sol is None:
+        return None
+    return sol, margins, relaxed
 
 
 def _finish(res, u0, cons, dt) -> QPResult:
@@ -361,7 +409,7 @@ def _finish(res, u0, cons, dt) -> QPResult:
 OSQP_TIGHT = dict(eps_abs=1e-10, eps_rel=1e-10, eps_prim_inf=1e-12, eps_dual_inf=1e-12, polishing=True,
                   max_iter=20000, polish_refine_iter=10, verbose=False)
 OSQP_DEFAULT = dict(verbose=False)
-RELAX_WEIGHT = 1e8       # OSQP policy: penalty on each squared slack (rows normalised)
+RELAX_WEIGHT = 1e6       # OSQP policy: penalty on each squared slack (rows normalised); 1e8 stalls OSQP
 
 
 @contextlib.contextmanager
@@ -390,10 +438,10 @@ def osqp_solve(u0, rows_a, rows_b, settings=None):
     A = sp.csc_matrix(np.asarray(rows_a, dtype=float).reshape(-1, n)) if rows_a else sp.csc_matrix((0, n))
     l = -np.asarray(rows_b, dtype=float)
     m = osqp.OSQP()
-    m.setup(P=sp.identity(n, format="csc"), q=-np.asarray(u0, dtype=float), A=A, l=l,
-            u=np.full(len(rows_b), np.inf), **(OSQP_TIGHT if settings is None else settings))
     with _quiet_stdout():
-        r = m.solve()
+        m.setup(P=sp.identity(n, format="csc"), q=-np.asarray(u0, dtype=float), A=A, l=l,
+                u=np.full(len(rows_b), np.inf), **(OSQP_TIGHT if settings is None else settings))
+        r = m.solve(raise_error=False)
     return tuple(float(x) for x in r.x), r.info.status_val, r.info.iter
 
 
@@ -442,9 +490,9 @@ def _solve_osqp(u0, cons, safe_default):
     A = sp.csc_matrix(np.asarray(A_rows, dtype=float).reshape(-1, n + ns))
     l = -np.asarray([r[1] for r in exact] + [r[1] for r in soft], dtype=float)
     m = osqp.OSQP()
-    m.setup(P=P, q=q, A=A, l=l, u=np.full(len(l), np.inf), **OSQP_TIGHT)
     with _quiet_stdout():
-        r = m.solve()
+        m.setup(P=P, q=q, A=A, l=l, u=np.full(len(l), np.inf), **OSQP_TIGHT)
+        r = m.solve(raise_error=False)
     relaxed = tuple(sorted({s[2] for s in soft} | bad))
     return dict(u=tuple(float(x) for x in r.x[:n]), status=status, cand=r.info.iter, relaxed=relaxed,
                 margins=(), backend="osqp")
