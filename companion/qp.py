@@ -506,29 +506,32 @@ def thrust_input_constraints(F_max: float) -> list[LinearConstraint]:
 
 
 def _bench(n_inst: int = 2000) -> None:
+    """Median wall-clock per solve (incl. result assembly), by outcome; random instances like the tests'."""
     import random
     import statistics
     rng = random.Random(1)
-    for label, n in (("thrust (n=1)", 1), ("torque (n=2)", 2)):
-        times = {"exact": [], "osqp": []}
+    box = [LinearConstraint((1.0, 0.0), 20.0, 0), LinearConstraint((-1.0, 0.0), 20.0, 0),
+           LinearConstraint((0.0, 1.0), 20.0, 0), LinearConstraint((0.0, -1.0), 20.0, 0)]
+    for label, n in (("thrust QP (n=1, 0..36 N + 1-3 barriers)", 1), ("torque QP (n=2, box + 1-4 barriers)", 2)):
+        times: dict[tuple[str, str], list[float]] = {}
         for _ in range(n_inst):
             if n == 1:
-                cons = thrust_input_constraints(36.0) + [LinearConstraint((rng.uniform(-2, 2),), rng.uniform(-20, 20))
-                                                         for _ in range(rng.randint(1, 3))]
+                cons = thrust_input_constraints(36.0) + [
+                    LinearConstraint((rng.uniform(-2, 2),), rng.uniform(-20, 40), rng.choice([2, 3]))
+                    for _ in range(rng.randint(1, 3))]
                 u = (rng.uniform(-5, 45),)
             else:
-                cons = [LinearConstraint((1.0, 0.0), 20.0, 0), LinearConstraint((-1.0, 0.0), 20.0, 0),
-                        LinearConstraint((0.0, 1.0), 20.0, 0), LinearConstraint((0.0, -1.0), 20.0, 0)]
-                cons += [LinearConstraint((rng.gauss(0, 1), rng.gauss(0, 1)), rng.uniform(-5, 20))
-                         for _ in range(rng.randint(1, 4))]
+                cons = box + [LinearConstraint((rng.gauss(0, 1), rng.gauss(0, 1)), rng.uniform(-5, 20), rng.choice([2, 3]))
+                              for _ in range(rng.randint(1, 4))]
                 u = (rng.uniform(-30, 30), rng.uniform(-30, 30))
-            for be in times:
+            for be in ("exact", "osqp"):
                 t = time.perf_counter()
-                solve_projection(u, cons, backend=be)
-                times[be].append(time.perf_counter() - t)
-        print(f"{label}: median exact {statistics.median(times['exact']) * 1e6:.1f} µs, "
-              f"osqp(tight) {statistics.median(times['osqp']) * 1e6:.1f} µs over {n_inst} random instances "
-              f"(incl. infeasible ones)")
+                r = solve_projection(u, cons, backend=be)
+                times.setdefault((be, r.status), []).append(time.perf_counter() - t)
+        print(label)
+        for (be, st), v in sorted(times.items()):
+            print(f"  {be:5s} {st:17s} n={len(v):5d}  median {statistics.median(v) * 1e6:8.1f} µs  "
+                  f"max {max(v) * 1e6:8.1f} µs")
 
 
 if __name__ == "__main__":
