@@ -111,4 +111,6 @@ def quat_conjugate(q: Quat) -> Quat:
 
 def wrap_pi(angle: float) -> float:
     """Wrap an angle to [-pi, pi)."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi
+    w = (angle + math.pi) % (2 * math.pi) - math.pi
+    # A tiny negative (angle + pi) makes the modulo round up to exactly 2*pi, giving +pi.
+    return w if w < math.pi else -math.pi

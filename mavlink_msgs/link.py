@@ -150,9 +150,10 @@ class Link:
             self.stats.reject(f"undecodable frame from {addr}: {e}")
             _reset_parser(self.parser)
         for m in msgs:
-            if m.get_type() == "BAD_DATA":
+            if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN_"):
+                # pymavlink hands unknown ids back as UNKNOWN_<id> *without* a CRC check.
                 self.stats.bad_data += 1
-                reason = getattr(m, "reason", "bad data")
+                reason = getattr(m, "reason", None) or f"unknown message id {m.get_type()[8:]}"
                 self.stats.reject(f"bad data from {addr}: {reason}")
                 continue
             self.stats.messages += 1
@@ -191,7 +192,10 @@ class Link:
     # -- sending -----------------------------------------------------------------------
     def encode(self, msg) -> bytes:
         """Frame ``msg`` with this link's system/component id and sequence number."""
-        return msg.pack(self.encoder)
+        data = msg.pack(self.encoder)
+        # pack() stamps encoder.seq but only MAVLink.send() advances it; we never call send().
+        self.encoder.seq = (self.encoder.seq + 1) % 256
+        return data
 
     def send(self, msg) -> bytes:
         data = self.encode(msg)

@@ -138,8 +138,12 @@ def statustext(severity: int, text: str) -> list:
     if len(data) <= 50:
         return [mavlink.MAVLink_statustext_message(severity, data, 0, 0)]
     msg_id = (hash(text) & 0xFFFE) + 1
-    return [mavlink.MAVLink_statustext_message(severity, data[i:i + 50], msg_id, k)
-            for k, i in enumerate(range(0, len(data), 50))]
+    chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
+    if len(data) % 50 == 0:
+        # A NUL in the text marks the last chunk (common.xml chunk_seq): a text that fills its
+        # last chunk exactly needs an empty terminating chunk, or receivers wait for more.
+        chunks.append(b"")
+    return [mavlink.MAVLink_statustext_message(severity, c, msg_id, k) for k, c in enumerate(chunks)]
 
 
 def command_ack(command: int, result: int, target_system: int = 0, target_component: int = 0):

@@ -105,7 +105,8 @@ class ThrustCurve:
         if self.kind == "linear" or self.expo == 0.0:
             return f
         e = self.expo
-        return ((e - 1) + math.sqrt((1 - e) ** 2 + 4 * e * f)) / (2 * e)
+        # ((e-1) + sqrt((1-e)^2 + 4ef)) / (2e), rationalised: no cancellation for small e.
+        return 2 * f / ((1 - e) + math.sqrt((1 - e) ** 2 + 4 * e * f))
 
 
 @dataclass(frozen=True)
@@ -163,12 +164,13 @@ class Profile:
         return self.thrust_curve.to_normalized(self.frame.mass * self.frame.gravity, self.actuator.thrust_max)
 
     def rotor_positions(self) -> tuple[tuple[float, float, float], ...]:
-        """X frame, FRD body axes: (x, y, spin) per rotor; spin +1 = reaction torque +z (CW prop seen from above).
+        """X frame, FRD body axes: (x, y, spin) per rotor; spin +1 = reaction torque +z (CCW prop seen from above).
 
-        Order front-right, back-left, front-left, back-right (ArduPilot/PX4 quad-X numbering).
+        Order front-right, back-left, front-left, back-right (ArduPilot/PX4 quad-X numbering:
+        1 and 2 spin CCW, 3 and 4 CW; a CCW prop's reaction yaws the body clockwise, +z in NED).
         """
         a = self.frame.arm_length / math.sqrt(2.0)
-        return ((a, a, -1.0), (-a, -a, -1.0), (a, -a, 1.0), (-a, a, 1.0))
+        return ((a, a, 1.0), (-a, -a, 1.0), (a, -a, -1.0), (-a, a, -1.0))
 
     def mixer(self) -> tuple[tuple[float, ...], ...]:
         """A with [F, τx, τy, τz]ᵀ = A·f for rotor thrusts f (τ = Σ r_i × (0, 0, −f_i) + spin·k·f_i)."""
