@@ -56,28 +56,27 @@ class RotorModel:
 
     def rotor_thrusts(self, F: float, tau) -> list[float]:
         fmax = self.fmax
-        inv = self._inv
+        (c0, r0, p0, y0), (c1, r1, p1, y1), (c2, r2, p2, y2), (c3, r3, p3, y3) = self._inv
         tx, ty, tz = tau
         # 1. roll/pitch differential d_i, scaled down together if it spans more than [0, fmax].
-        d = [row[1] * tx + row[2] * ty for row in inv]
-        spread = max(d) - min(d)
-        if spread > fmax:
-            k = fmax / spread
-            d = [v * k for v in d]
+        d0, d1, d2, d3 = r0 * tx + p0 * ty, r1 * tx + p1 * ty, r2 * tx + p2 * ty, r3 * tx + p3 * ty
+        hi, lo = max(d0, d1, d2, d3), min(d0, d1, d2, d3)
+        if hi - lo > fmax:
+            k = fmax / (hi - lo)
+            d0, d1, d2, d3, hi, lo = d0 * k, d1 * k, d2 * k, d3 * k, hi * k, lo * k
         # 2. collective c (per rotor) as near F/4 as the spread allows: c + d_i ∈ [0, fmax] ∀i.
-        c = clamp(F * inv[0][0], -min(d), fmax - max(d))
+        c = clamp(F * c0, -lo, fmax - hi)
         # 3. yaw: the largest α ∈ [0, 1] with c + d_i + α·y_i ∈ [0, fmax] ∀i.
         alpha = 1.0
-        for row, di in zip(inv, d):
-            yi = row[3] * tz
-            base = c + di
+        for base, yi in ((c + d0, y0 * tz), (c + d1, y1 * tz), (c + d2, y2 * tz), (c + d3, y3 * tz)):
             if yi > 0.0 and base + yi > fmax:
                 alpha = min(alpha, (fmax - base) / yi)
             elif yi < 0.0 and base + yi < 0.0:
                 alpha = min(alpha, base / -yi)
-        alpha = max(0.0, alpha)
+        a = max(0.0, alpha) * tz
         # Final clamp only absorbs rounding (the steps above already keep each rotor in range).
-        return [clamp(c + di + alpha * row[3] * tz, 0.0, fmax) for row, di in zip(inv, d)]
+        return [clamp(c + d0 + a * y0, 0.0, fmax), clamp(c + d1 + a * y1, 0.0, fmax),
+                clamp(c + d2 + a * y2, 0.0, fmax), clamp(c + d3 + a * y3, 0.0, fmax)]
 
     def apply(self, F: float, tau) -> tuple[float, tuple[float, float, float]]:
         """What the frame produces for the demand (F, τ): A·sat(f)."""

@@ -109,6 +109,19 @@ class Autopilot:
         self.thrust_n = 0.0                   # newtons of the last setpoint that set thrust
         self.timed_out = False                # a timeout was announced and not yet resolved
         self.hold_yaw: float | None = None
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """Choose the control law once per change of inputs (they change only between ticks), so
+        that :meth:`demand`, called every physics step, does no bookkeeping."""
+        if not self.armed:
+            self._law = "off"
+        elif self.following:
+            sp = self.setpoint
+            self._law = "attitude" if sp.attitude_valid else "rates"
+            self._rates_cmd = sp.commanded_rates()
+        else:
+            self._law = "hold"
 
     # -- modes and arming (return a MAV_RESULT and, if refused, why) -----------------------
     @property
@@ -127,6 +140,7 @@ class Autopilot:
         self.armed = want
         if not want:
             self.hold_yaw = None
+        self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
 
     def set_mode(self, custom_mode: int, t: float) -> tuple[int, str | None]:
@@ -134,6 +148,7 @@ class Autopilot:
             # PX4: "OFFBOARD requires a setpoint stream" (MAVSDK's start() sets one first).
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "offboard refused: no recent setpoint"
         self.custom_mode = custom_mode
+        self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
 
     # -- setpoints ---------------------------------------------------------------------------
@@ -143,10 +158,10 @@ class Autopilot:
         self.setpoint_time = t
         if sp.thrust_valid:
             self.thrust_n = self.profile.thrust_curve.to_newtons(sp.thrust, self.thrust_max)
-        if self.timed_out:
-            self.timed_out = False
-            return "setpoints resumed: following SET_ATTITUDE_TARGET"
-        return None
+        resumed = self.timed_out
+        self.timed_out = False
+        self._refresh()
+        return "setpoints resumed: following SET_ATTITUDE_TARGET" if resumed else None
 
     def _fresh(self, t: float) -> bool:
         return t - self.setpoint_time <= self.setpoint_timeout
@@ -162,33 +177,32 @@ class Autopilot:
                 and not self._fresh(t)):
             self.timed_out = True
             self.hold_yaw = None
+            self._refresh()
             return (f"setpoint timeout ({self.setpoint_timeout:g} s): holding level hover")
         return None
 
     # -- control at physics rate ---------------------------------------------------------
     def demand(self, s) -> tuple[float, tuple[float, float, float]]:
         """(F, τ) demanded for state s, before actuator saturation."""
-        if not self.armed:
-            self.hold_yaw = None
+        law = self._law
+        if law == "off":
             return 0.0, (0.0, 0.0, 0.0)
-        quat = (s[6], s[7], s[8], s[9])
         rates = (s[10], s[11], s[12])
-        if self.following:
-            sp = self.setpoint
-            F = self.thrust_n
-            cmd = sp.commanded_rates()
-            if sp.attitude_valid:
-                att = attitude_error_rates(quat, sp.q, self.attitude_gain)
-                cmd = (att[0] + cmd[0], att[1] + cmd[1], att[2] + cmd[2])   # rates as feed-forward
-            self.hold_yaw = None
+        if law == "rates":
+            return self.thrust_n, rate_loop(self._rates_cmd, rates, self.inertia, self.rate_gain)
+        quat = (s[6], s[7], s[8], s[9])
+        if law == "attitude":
+            att = attitude_error_rates(quat, self.setpoint.q, self.attitude_gain)
+            ff = self._rates_cmd                                          # valid rates: feed-forward
+            cmd = (att[0] + ff[0], att[1] + ff[1], att[2] + ff[2])
+            return self.thrust_n, rate_loop(cmd, rates, self.inertia, self.rate_gain)
+        # Level hover hold (no offboard mode, no setpoint yet, or setpoint timeout).
+        if self.hold_yaw is None:
+            self.hold_yaw = yaw_of(quat)
+        cmd = attitude_error_rates(quat, level_quat(self.hold_yaw), self.attitude_gain)
+        if s[2] >= 0.0:
+            F = 0.0        # landed: motors at idle, the hold does not take off by itself
         else:
-            # Level hover hold (no offboard mode, no setpoint yet, or setpoint timeout).
-            if self.hold_yaw is None:
-                self.hold_yaw = yaw_of(quat)
-            cmd = attitude_error_rates(quat, level_quat(self.hold_yaw), self.attitude_gain)
-            if s[2] >= 0.0:
-                F = 0.0        # landed: motors at idle, the hold does not take off by itself
-            else:
-                r33 = max(HOLD_MIN_R33, 1.0 - 2.0 * (s[7] * s[7] + s[8] * s[8]))
-                F = self.mass * (self.gravity + HOLD_VZ_GAIN * s[5]) / r33
+            r33 = max(HOLD_MIN_R33, 1.0 - 2.0 * (s[7] * s[7] + s[8] * s[8]))
+            F = self.mass * (self.gravity + HOLD_VZ_GAIN * s[5]) / r33
         return F, rate_loop(cmd, rates, self.inertia, self.rate_gain)

@@ -56,11 +56,11 @@ class Vehicle:
     def on_ground(self) -> bool:
         return self.state.z >= 0.0
 
-    def step(self) -> None:
-        """One physics step."""
+    def step(self, fext=(0.0, 0.0, 0.0)) -> None:
+        """One physics step under the external force fext (N, world)."""
         F, tau = self.autopilot.demand(self.state)
         F, tau = self.actuator.apply(F, tau)
-        s = dynamics.rk4_step(self.state, self.h, F, tau, self.wind.current(), self._k)
+        s = dynamics.rk4_step(self.state, self.h, F, tau, fext, self._k)
         if s.z >= 0.0:
             s = dynamics.ground_contact(s)
         self.state = s
@@ -70,8 +70,9 @@ class Vehicle:
     def advance_tick(self) -> str | None:
         """Step physics to the next telemetry tick; a STATUSTEXT-worthy message if the autopilot has one."""
         step = self.step
+        fext = self.wind.current()          # held over the tick (the gust updates per tick)
         for _ in range(self.steps_per_tick):
-            step()
+            step(fext)
         self.ticks += 1
         self.wind.update(self.steps_per_tick * self.h)
         s = self.state

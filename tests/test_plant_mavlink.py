@@ -390,6 +390,7 @@ def test_fuzz_ten_thousand_malformed_datagrams_while_flying(tmp_path, client):
         assert counts["for other ids"] >= 2 * per_kind             # foreign setpoint and disarm
         assert counts["rejected commands"] >= per_kind             # NaN arm
         assert counts["bad frames"] + counts["truncated"] >= 3 * per_kind   # truncated, crc, unknown (+ random)
+        assert sum(counts.values()) >= len(datagrams)
         # The truth stayed sane: it hovered where it started, level, never disarmed.
         rows = truth.read_text().splitlines()[1:]
         for line in rows:
@@ -399,4 +400,46 @@ def test_fuzz_ten_thousand_malformed_datagrams_while_flying(tmp_path, client):
             assert abs(v[8]) < 1e-6 and abs(v[9]) < 1e-6        # qx, qy: level
     finally:
         fuzz.close()
+        plant.kill()
+
+
+def test_scenario_start_is_airborne_armed_in_offboard_and_speed_scales_sim_time(tmp_path, client):
+    plant = Plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--scenario", "hover",
+                  "--speed", "4", "--duration", "20")
+    try:
+        hb = client.heartbeat()
+        assert hb.base_mode & apm.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == OFFBOARD
+        t0 = time.monotonic()
+        client.stream(1.5)
+        t1 = time.monotonic()
+        stamps = [m.time_boot_ms for m, t in zip(client.msgs, client.times)
+                  if t0 + 0.2 <= t < t1 and m.get_type() == "LOCAL_POSITION_NED"]
+        sim_per_wall = (stamps[-1] - stamps[0]) / 1000.0 / (t1 - t0 - 0.2)
+        assert 3.0 < sim_per_wall < 5.0                   # --speed 4
+        assert abs(last(client, "LOCAL_POSITION_NED").z + 3.0) < 0.2   # the scenario's 3 m
+    finally:
+        plant.kill()
+
+
+def test_lockstep_waits_for_the_answer_and_resends_the_tick(tmp_path, client):
+    plant = Plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--lockstep", "--position", "0,0,-1",
+                  "--duration", "10", "--lockstep-timeout", "3")
+    try:
+        assert client.heartbeat() is not None
+        client.wait_for(lambda m: False, 1.2)               # nobody answers: sim time stands still
+        lpn = of(client.msgs, "LOCAL_POSITION_NED")
+        assert len(lpn) >= 4 and {m.time_boot_ms for m in lpn} == {0}   # tick 0 re-sent every ~0.2 s
+        hbs = [m for m in client.msgs if m.get_type() == "HEARTBEAT"]
+        assert len(hbs) >= 2                                   # keep-alive while waiting
+        # An answer to tick 0 advances exactly one tick (4 ms), then it waits again.
+        client.setpoint(time_boot_ms=0)
+        m = client.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 0, 3.0)
+        assert m.time_boot_ms == 4
+        client.setpoint(time_boot_ms=0)                        # stale for tick 4: dropped
+        client.wait_for(lambda m: False, 0.6)
+        assert max(m.time_boot_ms for m in of(client.msgs, "LOCAL_POSITION_NED")) == 4
+        client.setpoint(time_boot_ms=4)
+        m = client.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 4, 3.0)
+        assert m.time_boot_ms == 8
+    finally:
         plant.kill()
