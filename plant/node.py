@@ -99,7 +99,7 @@ class Node:
             self._set_interval(mid, None)
         self._stop = False
         self._last_report = 0.0
-        self._reported = self.counters.summary(links)    # report only once something happened
+        self._reported = self._bad_input_key()    # report only once something happened
         self._reject_text_at: dict[str, float] = {}
         self.sent_ticks = 0
         self._meas_tick = -1
@@ -127,10 +127,17 @@ class Node:
         if not force and now - self._last_report < REPORT_S:
             return
         self._last_report = now
-        text = self.counters.summary(self.links)
-        if text != self._reported:
-            self._reported = text
-            self.say(mavlink.MAV_SEVERITY_NOTICE, "input: " + text)
+        key = self._bad_input_key()
+        if key != self._reported:
+            # Only bad input re-triggers the report; messages we merely do not act on (PING,
+            # PARAM_REQUEST_LIST, ...) are normal chatter, counted in the text but not a reason to talk.
+            self._reported = key
+            self.say(mavlink.MAV_SEVERITY_NOTICE, "input: " + self.counters.summary(self.links))
+
+    def _bad_input_key(self) -> tuple:
+        c = self.counters
+        return (sum(l.stats.bad_data for l in self.links), sum(l.stats.truncated for l in self.links),
+                c.rejected_setpoints, c.rejected_commands, c.foreign, c.stale_setpoints, c.lockstep_timeouts)
 
     # -- telemetry -----------------------------------------------------------------------
     def _default_ticks(self, mid: int) -> int:
