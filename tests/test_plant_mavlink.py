@@ -357,15 +357,19 @@ def test_fuzz_ten_thousand_malformed_datagrams_while_flying(tmp_path, client):
         datagrams = malformed_datagrams(12_000)
         t0 = time.monotonic()
         sent = 0
-        nxt = time.monotonic()
-        while sent < len(datagrams):            # ~3000 datagrams/s while the setpoints keep coming
-            for d in datagrams[sent:sent + 30]:
-                fuzz.sendto(d, ("127.0.0.1", port))
-            sent += 30
-            if time.monotonic() >= nxt:
+        next_batch = next_sp = time.monotonic()
+        while sent < len(datagrams):            # 30 datagrams every 10 ms (3000/s), setpoints at 50 Hz
+            now = time.monotonic()
+            if now >= next_batch:
+                for d in datagrams[sent:sent + 30]:
+                    fuzz.sendto(d, ("127.0.0.1", port))
+                sent += 30
+                next_batch += 0.01
+            if now >= next_sp:
                 client.setpoint()
-                nxt += 0.02
-            client.poll(0.008)
+                next_sp += 0.02
+            client.poll(0.002)
+            time.sleep(0.001)
         t1 = time.monotonic()
         client.stream(1.0)
         t2 = time.monotonic()
@@ -376,7 +380,8 @@ def test_fuzz_ten_thousand_malformed_datagrams_while_flying(tmp_path, client):
         assert hb.base_mode & apm.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == OFFBOARD
         # It said so.
         texts = [m.text for m in of(client.msgs, "STATUSTEXT")]
-        assert any(t.startswith("input: bad frames") for t in texts), texts
+        assert any(t.startswith("input: bad frames") for t in texts), (texts, plant.stderr())
+        assert t1 - t0 > 3.0                     # the storm lasted (a paced, not instantaneous, flood)
         assert any("rejected setpoint" in t for t in texts)
         assert plant.wait(30) == 0
         err = plant.stderr()
