@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from mavlink_msgs.attitude import quat_conjugate, quat_multiply
+from mavlink_msgs.attitude import quat_conjugate, quat_multiply, quat_normalize
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.messages import AttitudeTarget
 
@@ -120,6 +120,8 @@ class Autopilot:
             sp = self.setpoint
             self._law = "attitude" if sp.attitude_valid else "rates"
             self._rates_cmd = sp.commanded_rates()
+            if sp.attitude_valid:      # validate() allows |q| within 1e-3 of 1 (float32 on the wire)
+                self._q_target = quat_normalize(sp.q)
         else:
             self._law = "hold"
 
@@ -192,7 +194,7 @@ class Autopilot:
             return self.thrust_n, rate_loop(self._rates_cmd, rates, self.inertia, self.rate_gain)
         quat = (s[6], s[7], s[8], s[9])
         if law == "attitude":
-            att = attitude_error_rates(quat, self.setpoint.q, self.attitude_gain)
+            att = attitude_error_rates(quat, self._q_target, self.attitude_gain)
             ff = self._rates_cmd                                          # valid rates: feed-forward
             cmd = (att[0] + ff[0], att[1] + ff[1], att[2] + ff[2])
             return self.thrust_n, rate_loop(cmd, rates, self.inertia, self.rate_gain)
