@@ -21,6 +21,7 @@ Clock (design.md §5), timestamps always sim time:
 """
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import time
@@ -28,7 +29,7 @@ from dataclasses import dataclass, field
 
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.link import Link, wait_any
-from mavlink_msgs.messages import AttitudeTarget, command_ack, heartbeat, nonfinite_fields, statustext
+from mavlink_msgs.messages import AttitudeTarget, command_ack, heartbeat, statustext
 
 SYSTEM_ID = 1
 COMPONENT_ID = 1
@@ -56,6 +57,8 @@ STREAMS = (
     (MSG_ATTITUDE_QUATERNION, None),
     (MSG_LOCAL_POSITION_NED, None),
 )
+# How many leading parameters each handled command needs (they must be finite).
+REQUIRED_PARAMS = {400: 1, 176: 2, 511: 2, 512: 1, 520: 0}
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
 
@@ -274,12 +277,17 @@ class Node:
     def _command(self, msg) -> None:
         cmd = msg.command
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
-        p = (msg.param1, msg.param2, msg.param3, msg.param4)
-        if nonfinite_fields(msg) and cmd in (400, 176, 511, 512, 520):
+        raw = (msg.param1, msg.param2, msg.param3, msg.param4)
+        # MAVLink lets a sender leave a parameter unused as NaN (MAVSDK does: REQUEST_MESSAGE p2..p7,
+        # ARM p2...): NaN in a parameter a command needs is an error, elsewhere it means "default".
+        need = REQUIRED_PARAMS.get(cmd, 0)
+        bad = [f"param{i + 1}" for i in range(need) if not math.isfinite(raw[i])]
+        if bad:
             self.counters.rejected_commands += 1
             self._ack(cmd, mavlink.MAV_RESULT_DENIED, src_sys, src_comp)
-            self._reject("command", f"command {cmd} with non-finite {nonfinite_fields(msg)}")
+            self._reject("command", f"command {cmd} with non-finite {bad}")
             return
+        p = tuple(v if math.isfinite(v) else 0.0 for v in raw)
         ap = self.v.autopilot
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):

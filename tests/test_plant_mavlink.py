@@ -155,7 +155,8 @@ def test_arm_offboard_stream_rates_timeout_hold_and_resume(tmp_path, client):
         assert hb.type == apm.MAV_TYPE_QUADROTOR and hb.autopilot == apm.MAV_AUTOPILOT_PX4
         assert not hb.base_mode & apm.MAV_MODE_FLAG_SAFETY_ARMED
 
-        assert client.command(400, 1) == apm.MAV_RESULT_ACCEPTED
+        nan = math.nan                  # MAVSDK leaves unused parameters NaN, as MAVLink allows
+        assert client.command(400, 1, nan, nan, nan, nan, nan, nan) == apm.MAV_RESULT_ACCEPTED
         # Like PX4, OFFBOARD needs a setpoint stream first.
         assert client.command(176, 1 | 128, 6) == apm.MAV_RESULT_TEMPORARILY_REJECTED
         client.stream(0.3, thrust=0.14)
@@ -209,7 +210,8 @@ def test_arm_offboard_stream_rates_timeout_hold_and_resume(tmp_path, client):
         assert client.command(511, 30, 0, pump=pump) == apm.MAV_RESULT_ACCEPTED
 
         # REQUEST_MESSAGE: known → the message; unknown → UNSUPPORTED; unknown command → UNSUPPORTED.
-        assert client.command(512, apm.MAVLINK_MSG_ID_AUTOPILOT_VERSION, pump=pump) == apm.MAV_RESULT_ACCEPTED
+        assert client.command(512, apm.MAVLINK_MSG_ID_AUTOPILOT_VERSION, nan, nan, nan, nan, nan, nan,
+                              pump=pump) == apm.MAV_RESULT_ACCEPTED
         assert client.wait_for(lambda m: m.get_type() == "AUTOPILOT_VERSION", 2.0, pump) is not None
         assert client.command(512, 4242, pump=pump) == apm.MAV_RESULT_UNSUPPORTED
         assert client.command(410, pump=pump) == apm.MAV_RESULT_UNSUPPORTED
