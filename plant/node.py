@@ -356,7 +356,8 @@ class Node:
             wall = time.monotonic() - wall0
             self.report(force=True)
             print(f"quad-plant: stopped at t={self.v.t:.3f} s sim after {wall:.2f} s wall "
-                  f"({self.v.t / wall if wall > 0 else 0:.1f}x); {self.counters.summary(self.links)}",
+                  f"({self.v.t / wall if wall > 0 else 0:.1f}x, {self.counters.overruns} overruns); "
+                  f"{self.counters.summary(self.links)}",
                   file=self.log, flush=True)
             if self.truth is not None:
                 self.truth.close()
