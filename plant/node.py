@@ -25,6 +25,7 @@ import math
 import signal
 import sys
 import time
+import traceback
 from dataclasses import dataclass, field
 
 from mavlink_msgs.dialect import mavlink
@@ -72,6 +73,7 @@ class Counters:
     stale_setpoints: int = 0           # lockstep: stamped before the tick being answered
     lockstep_timeouts: int = 0
     overruns: int = 0                  # real time: the sim fell behind and skipped ahead
+    handler_errors: int = 0            # a message our handler failed on (a plant bug, reported)
     unhandled: dict = field(default_factory=dict)   # decoded messages we do not act on, by type
 
     def summary(self, links) -> str:
@@ -81,7 +83,7 @@ class Counters:
         return (f"bad frames {bad}, truncated {trunc}, rejected setpoints {self.rejected_setpoints}, "
                 f"rejected commands {self.rejected_commands}, for other ids {self.foreign}, "
                 f"stale {self.stale_setpoints}, lockstep timeouts {self.lockstep_timeouts}, "
-                f"unhandled msgs {unh}")
+                f"unhandled msgs {unh}, handler errors {self.handler_errors}")
 
 
 class Node:
@@ -140,7 +142,8 @@ class Node:
     def _bad_input_key(self) -> tuple:
         c = self.counters
         return (sum(l.stats.bad_data for l in self.links), sum(l.stats.truncated for l in self.links),
-                c.rejected_setpoints, c.rejected_commands, c.foreign, c.stale_setpoints, c.lockstep_timeouts)
+                c.rejected_setpoints, c.rejected_commands, c.foreign, c.stale_setpoints, c.lockstep_timeouts,
+                c.handler_errors)
 
     # -- telemetry -----------------------------------------------------------------------
     def _default_ticks(self, mid: int) -> int:
@@ -230,7 +233,14 @@ class Node:
         out = []
         for link in self.links:
             for rx in link.recv():
-                sp = self.handle(rx.msg)
+                try:
+                    sp = self.handle(rx.msg)
+                except Exception as e:     # a message we mishandle must not bring the vehicle down
+                    self.counters.handler_errors += 1
+                    self._reject("message", f"{rx.msg.get_type()} raised {type(e).__name__}: {e}")
+                    if self.counters.handler_errors <= 3:
+                        traceback.print_exc(file=self.log)
+                    continue
                 if sp is not None:
                     out.append(sp)
         return out

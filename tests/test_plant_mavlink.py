@@ -398,6 +398,7 @@ def test_fuzz_ten_thousand_malformed_datagrams_while_flying(tmp_path, client):
         assert counts["rejected commands"] >= per_kind             # NaN arm
         assert counts["bad frames"] + counts["truncated"] >= 3 * per_kind   # truncated, crc, unknown (+ random)
         assert sum(counts.values()) >= len(datagrams)
+        assert counts["handler errors"] == 0                       # all of it handled by design, no luck
         # The truth stayed sane: it hovered where it started, level, never disarmed.
         rows = truth.read_text().splitlines()[1:]
         for line in rows:
