@@ -290,20 +290,24 @@ def lockstep_flight(tmp_path: Path, name: str, sim_seconds: float = 3.0, extra=(
 
 
 def test_two_lockstep_runs_same_seed_give_identical_truth_even_under_cpu_load(tmp_path):
-    a = lockstep_flight(tmp_path, "a")
+    a = lockstep_flight(tmp_path, "a", sim_seconds=5.0)
     loaders = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
     try:
-        b = lockstep_flight(tmp_path, "b")
+        time.sleep(0.5)                             # both cores busy before the second run starts
+        b = lockstep_flight(tmp_path, "b", sim_seconds=5.0)
     finally:
         for p in loaders:
             p.kill()
             p.wait()
     rows = a.decode().splitlines()
     assert rows[0] == "t,x,y,z,vx,vy,vz,qw,qx,qy,qz,p,q,r,F,tau_x,tau_y,tau_z,cmd_thrust,cmd_p,cmd_q,cmd_r"
-    assert len(rows) == 1 + 3 * 250 + 1            # tick 0 .. tick 750 at 250 Hz
+    assert len(rows) == 1 + 5 * 250 + 1            # tick 0 .. tick 1250 at 250 Hz
     last_row = [float(v) for v in rows[-1].split(",")]
-    assert last_row[0] == 3.0 and last_row[3] < -2.2   # it flew (climbing toward 3 m)
+    assert last_row[0] == 5.0 and last_row[3] < -2.5   # it flew (climbing toward 3 m)
     assert a == b
+    # Not vacuous: the seeded noise reaches the flight through the client, so another seed differs.
+    c = lockstep_flight(tmp_path, "c", sim_seconds=1.0, extra=("--seed", "8")).decode().splitlines()
+    assert c[1:] != rows[1:len(c)] and c[1] == rows[1]          # same start, different flight
 
 
 # -- bad input -----------------------------------------------------------------------------
