@@ -153,3 +153,23 @@ def test_gust_has_the_stated_stationary_sigma():
         xs.append(w.current()[1])
     assert statistics.pstdev(xs) == pytest.approx(0.3, rel=0.08)
     assert abs(statistics.fmean(xs)) < 0.03
+
+
+def test_rotor_frame_saturated_by_a_yaw_demand_keeps_level_and_altitude():
+    """px4-sih-quadx: 10 rad/s yaw at hover thrust saturates the rotors; the priority (roll/pitch,
+    then thrust, then yaw) keeps the frame level and at altitude while yaw gets what is left."""
+    prof = load_profile("px4-sih-quadx")
+    v = Vehicle(prof, State(z=-10.0), noise_scale=0.0)
+    sp = AttitudeTarget.rates_thrust(0.0, 0.0, 10.0, prof.hover_thrust)
+    saturated = 0
+    for _ in range(500):                                                   # 2 s
+        v.autopilot.accept_setpoint(sp, v.t)
+        v.advance_tick()
+        F, tau = v.applied
+        saturated += tau[2] < v.autopilot.demand(v.state)[1][2] - 1e-9
+    s = v.state
+    assert saturated > 100                                                 # yaw really was limited
+    assert abs(s.qx) < 1e-9 and abs(s.qy) < 1e-9                           # level
+    assert abs(s.z + 10.0) < 1e-6                                          # thrust kept: altitude held
+    assert 0.5 < s.r < 10.0                                                # spinning up, slower than asked
+    assert F == pytest.approx(prof.frame.mass * prof.frame.gravity, rel=1e-6)
