@@ -6,8 +6,10 @@
              saturate each rotor to [0, rotor_thrust_max], and report what the rotors then really
              produce, [F, τ] = A·f.
 
-Saturation priority of the rotor model (ArduCopter's AP_MotorsMatrix::output_armed_stabilizing
-makes the same choice): **roll/pitch first, then collective thrust, then yaw.**  Roll and pitch keep
+Saturation priority of the rotor model: **roll/pitch first, then collective thrust, then yaw** —
+close to ArduCopter's AP_MotorsMatrix::output_armed_stabilizing, which also gives roll/pitch the first
+claim and limits yaw to the headroom left (ArduCopter lets the throttle yield only within its
+throttle-mix bounds; here the collective moves as far as roll/pitch need).  Roll and pitch keep
 the vehicle upright (losing them is a crash), thrust keeps it in the air, and yaw is the axis a
 quadrotor can most afford to give up (it only turns the vehicle about the thrust vector).
   1. roll/pitch: if the differential demand alone spans more than one rotor's range, scale τx, τy
