@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 from mavlink_msgs.profile import Profile
 
 from . import qp
-from .actuation import thrust_input_constraints, torque_input_constraints
+from .actuation import torque_input_constraints
+from .qp import thrust_input_constraints
 from .barriers import barrier_constraint
 from .bridge import rates_to_torques, torques_to_rates
 from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
