@@ -20,6 +20,8 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from mavlink_msgs.attitude import quat_to_rotmat
+
 
 class State(NamedTuple):
     x: float = 0.0
@@ -128,7 +130,7 @@ def rk4_step(s, h: float, F: float, tau, fext, k: tuple) -> State:
     The same arithmetic as :func:`rk4_reference`, unrolled: the rotational stages are computed
     first (they ignore the translation), the translational accelerations follow from each stage's
     R·e3 (eq:lin_accel), and the position uses the stage velocities v, v+h/2·a1, v+h/2·a2, v+h·a3
-    in closed form.  2.7× faster than the textbook loop in CPython (README, "The plant").
+    in closed form.  About 2× faster than the textbook loop in CPython (README, "The plant").
     """
     x, y, z, vx, vy, vz, qw, qx, qy, qz, p, q, r = s
     im, g, iix, iiy, iiz, c1, c2, c3 = k
@@ -194,7 +196,6 @@ def kinetic_energy_rot(s: State, b: Body) -> float:
 
 def angular_momentum_world(s: State, b: Body) -> tuple[float, float, float]:
     """R·I·Ω: conserved without torque."""
-    from mavlink_msgs.attitude import quat_to_rotmat
     R = quat_to_rotmat(s.quat)
     h = (b.ix * s.p, b.iy * s.q, b.iz * s.r)
     return tuple(R[i][0] * h[0] + R[i][1] * h[1] + R[i][2] * h[2] for i in range(3))
