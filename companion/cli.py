@@ -1,0 +1,93 @@
+"""``safety-companion``: the companion's command line.
+
+    safety-companion sim --scenario NAME|FILE|all [--out DIR] [--no-filter] [--noise none|X] ...
+
+Bad profiles, scenarios or options are a clear message on stderr and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mavlink_msgs.profile import ProfileError, load_profile
+from mavlink_msgs.scenario import builtin_scenarios, load_scenario
+
+PAPER_EXPERIMENTS = ("altitude", "lateral-position", "lateral-velocity", "unified")
+
+
+def _noise(value: str) -> float:
+    if value == "none":
+        return 0.0
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--noise takes 'none' or a scale >= 0, got {value!r}") from None
+    if not x >= 0:
+        raise argparse.ArgumentTypeError(f"--noise takes 'none' or a scale >= 0, got {value!r}")
+    return x
+
+
+def _scenarios(names: list[str]) -> list[str]:
+    out = []
+    for n in names:
+        out += list(PAPER_EXPERIMENTS) if n == "all" else [n]
+    return out
+
+
+def cmd_sim(args) -> int:
+    from . import sim   # the composition: imports plant
+
+    for name in _scenarios(args.scenario):
+        scn = load_scenario(name)
+        profile = load_profile(args.profile or scn.profile)
+        out = Path(args.out) / scn.name
+        out.mkdir(parents=True, exist_ok=True)
+
+        def progress(frac, _n=scn.name):
+            print(f"\r{_n}: {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
+
+        res = sim.run(scn, profile=profile, filtered=not args.no_filter, noise=args.noise,
+                      estimator=args.estimator, duration=args.duration, truth_path=out / "truth.csv",
+                      seed=args.seed, progress=None if args.quiet else progress)
+        if not args.quiet:
+            print("\r", end="", file=sys.stderr)
+        s = sim.write_outputs(out, scn, profile, res)
+        print(sim.format_summary(s))
+        print(f"  -> {out}/truth.csv, summary.md, summary.json\n")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="safety-companion", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("sim", help="fly scenarios in-process (core + plant dynamics, no UDP)")
+    s.add_argument("--scenario", action="append", required=True,
+                   help=f"built-in ({', '.join(builtin_scenarios())}), a TOML file, or 'all' (the paper's four); repeatable")
+    s.add_argument("--out", default="runs/sim", help="output directory (default runs/sim)")
+    s.add_argument("--profile", help="vehicle profile name or TOML file (default: the scenario's)")
+    s.add_argument("--no-filter", action="store_true", help="fly the nominal pilot alone (barriers only measured)")
+    s.add_argument("--noise", type=_noise, help="'none' or a scale on the profile's noise (default: the scenario's)")
+    s.add_argument("--estimator", choices=("auto", "kalman", "truth", "raw"), default="auto",
+                   help="state fed to the filter: Kalman estimate, truth, or raw telemetry (auto: kalman if noisy)")
+    s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
+    s.add_argument("--quiet", action="store_true", help="no progress line")
+    s.set_defaults(func=cmd_sim)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ProfileError, ValueError) as e:
+        print(f"safety-companion: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\nsafety-companion: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

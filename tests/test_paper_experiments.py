@@ -1,0 +1,77 @@
+"""The paper's four experiments (§V), flown noise-free in-process, checked on the plant's truth.
+
+Issue 3's acceptance: each barrier holds once the state is inside (position ≤ 5 mm, velocity
+≤ 5 mm/s over the limit), states starting outside enter, no QP is infeasible, tracking is below
+5 cm where the reference has stayed well inside for 2 s — and without the filter the same flights
+break their barriers, so these checks can fail.
+"""
+import pytest
+
+from companion import sim
+from companion.cli import PAPER_EXPERIMENTS
+from mavlink_msgs.profile import load_profile
+from mavlink_msgs.scenario import load_scenario
+
+TOL = {"position": 0.005, "velocity": 0.005, "tilt": 0.005}
+STATE_KIND = {"altitude_position": "position", "lateral_position": "position",
+              "altitude_velocity": "velocity", "lateral_velocity": "velocity", "tilt": "tilt"}
+
+
+@pytest.fixture(scope="module")
+def flights():
+    out = {}
+    for name in PAPER_EXPERIMENTS:
+        scn = load_scenario(name)
+        prof = load_profile(scn.profile)
+        out[name] = (scn, prof, sim.summarize(scn, prof, sim.run(scn, noise=0.0)))
+    return out
+
+
+@pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
+def test_paper_experiment_barriers_hold_on_the_truth(flights, name):
+    scn, _, s = flights[name]
+    assert s["diverged"] is None
+    assert s["infeasible_steps"] == 0, "a QP was infeasible in a paper experiment"
+    for b in s["barriers"]:
+        tol = TOL[STATE_KIND[b["kind"]]]
+        assert b["rows_after_entry"] > 0
+        assert b["max_excess"] <= tol, f"{b['kind']} exceeded its limit by {b['max_excess']:.4f} after entry"
+
+
+@pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
+def test_paper_experiment_states_starting_outside_enter(flights, name):
+    scn, _, s = flights[name]
+    for b in s["barriers"]:
+        if not b["started_inside"]:
+            assert b["entry_times"], f"{b['kind']} started outside and never entered"
+            assert b["entry_times"][0] < 5.0
+    if name == "unified":   # the paper's unified start: ẋ and ż outside their sets
+        outside = {b["kind"] for b in s["barriers"] if not b["started_inside"]}
+        assert {"lateral_velocity", "altitude_velocity"} <= outside
+
+
+def test_mid_flight_limit_change_is_obeyed(flights):
+    """Paper Fig. 4: one PARAM_SET tightens ẋ ±4 → ±1.25, ẏ ±2 → ±0.9 at t = 15 s."""
+    scn, prof, s = flights["lateral-velocity"]
+    lv = next(b for b in s["barriers"] if b["kind"] == "lateral_velocity")
+    # The tightened set is entered again after the change (a new stretch), then held.
+    assert len(lv["entry_times"]) == 1 and lv["entry_times"][0] < 4.0
+    assert lv["max_excess"] <= TOL["velocity"]
+
+
+@pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
+def test_paper_experiment_tracks_where_the_reference_is_inside(flights, name):
+    _, _, s = flights[name]
+    if s["tracking_rows"]:
+        assert s["tracking_max_inside_m"] < 0.05
+    if name == "lateral-velocity":      # the one experiment whose reference is inside for long
+        assert s["tracking_rows"] > 1000
+
+
+@pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
+def test_without_the_filter_the_same_flight_breaks_its_barriers(name):
+    scn = load_scenario(name)
+    prof = load_profile(scn.profile)
+    s = sim.summarize(scn, prof, sim.run(scn, noise=0.0, filtered=False))
+    worst = max(b["max_excess"] for b in s["barriers"] if b["kind"] != "tilt")
+    assert worst > 20 * TOL["position"], f"{name}: unfiltered flight stayed inside ({worst:.4f})"
