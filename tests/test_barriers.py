@@ -227,15 +227,20 @@ def test_jets_match_finite_differences_of_a_simulated_trajectory(kind, r, state,
     delta = jet.degree
     u = (F,) if kind in ALT else tau[:2]
     want = list(jet.derivs) + [jet.top(u)]
-    # (1) every derivative k = 1..δ as a central difference of h itself along the trajectory
+    # (1) every derivative k = 1..δ as a central difference of h itself along the trajectory.  Two steps:
+    # the 9-point stencils converge like dt⁶, so |fd(2dt) − fd(dt)| bounds fd(dt)'s own truncation error
+    # (≈ 1/63 of it) on fast states, while a wrong jet would stay off by the same amount at both steps.
     dt = 0.005
-    traj = trajectory(state, F, tau, model, dt, STENCIL_N, sub=10)
-    hs = [barrier_value(cfg, s) for s in traj]
-    assert hs[STENCIL_N] == pytest.approx(want[0], rel=1e-12, abs=1e-12)
-    scale = max(1.0, *map(abs, hs))      # rounding and truncation errors scale with |h| (not with |h^(k)|)
+    fds = {}
+    for step in (dt, 2 * dt):
+        traj = trajectory(state, F, tau, model, step, STENCIL_N, sub=10)
+        hs = [barrier_value(cfg, s) for s in traj]
+        assert hs[STENCIL_N] == pytest.approx(want[0], rel=1e-12, abs=1e-12)
+        fds[step] = [math.fsum(w * h for w, h in zip(stencil(k), hs)) / step ** k for k in range(delta + 1)]
+    scale = max(1.0, *map(abs, hs))      # rounding in the stencils scales with |h|, not with |h^(k)|
     for k in range(1, delta + 1):
-        fd = math.fsum(w * h for w, h in zip(stencil(k), hs)) / dt ** k
-        assert abs(fd - want[k]) <= 5e-5 * max(scale, abs(want[k])), (k, fd, want[k])
+        fd, coarse = fds[dt][k], fds[2 * dt][k]
+        assert abs(fd - want[k]) <= 2e-5 * max(scale, abs(want[k])) + abs(coarse - fd), (k, fd, coarse, want[k])
     # (2) tighter: each jet level is the time derivative of the level below it along the trajectory
     dt = 1e-3
     traj = trajectory(state, F, tau, model, dt, STENCIL_N, sub=2)
