@@ -104,9 +104,12 @@ def altitude_jet(state: VehicleState, model: Model, order: int = 0, degree: int 
     """
     _check_state(state)
     _check_model(model)
+    return _altitude_jet(state, model, order, 2 - order if degree is None else degree)
+
+
+def _altitude_jet(state: VehicleState, model: Model, order: int, degree: int) -> Jet:
     vals = (state.pos[2], state.vel[2])
-    return _from_chain(vals, model.gravity, (-state.R[2][2] / model.mass,), order,
-                       2 - order if degree is None else degree)
+    return _from_chain(vals, model.gravity, (-state.R[2][2] / model.mass,), order, degree)
 
 
 def _omega_dot_drift(state: VehicleState, model: Model) -> tuple[float, float]:
@@ -146,16 +149,24 @@ def lateral_jet(state: VehicleState, model: Model, F: float, axis: int, order: i
     _check_state(state)
     _check_model(model)
     _check_finite("thrust F", (F,))
+    return _lateral_jet(state, model, F, axis, order, 4 - order if degree is None else degree)
+
+
+def _lateral_jet(state: VehicleState, model: Model, F: float, axis: int, order: int, degree: int) -> Jet:
     k = -F / model.mass
     r3, d1, d2, g = _column3(state, model, axis)
     vals = (state.pos[axis], state.vel[axis], k * r3, k * d1)
-    return _from_chain(vals, k * d2, (k * g[0], k * g[1]), order, 4 - order if degree is None else degree)
+    return _from_chain(vals, k * d2, (k * g[0], k * g[1]), order, degree)
 
 
 def tilt_jet(state: VehicleState, model: Model) -> Jet:
     """Jet of R33 (= cos of the tilt angle between body z and world z) w.r.t. (τx, τy); δ = 2."""
     _check_state(state)
     _check_model(model)
+    return _tilt_jet(state, model)
+
+
+def _tilt_jet(state: VehicleState, model: Model) -> Jet:
     r33, d1, d2, g = _column3(state, model, 2)
     return Jet((r33, d1), d2, g)
 
@@ -181,7 +192,10 @@ def _mul(x: tuple[list[float], tuple[float, ...]], y: tuple[list[float], tuple[f
     xc, xg = x
     yc, yg = y
     n = len(xc)
-    c = [math.fsum(xc[i] * yc[k - i] for i in range(k + 1)) for k in range(n)]
+    c = [0.0] * n
+    for i, xi in enumerate(xc):
+        for j in range(n - i):
+            c[i + j] += xi * yc[j]
     g = tuple(xc[0] * b + yc[0] * a for a, b in zip(xg, yg))
     return c, g
 
@@ -245,13 +259,21 @@ def _check_finite(name: str, values) -> None:
 
 
 def _check_state(state: VehicleState) -> None:
-    _check_finite("state position", state.pos)
-    _check_finite("state velocity", state.vel)
-    _check_finite("state rotation R", [v for row in state.R for v in row])
-    _check_finite("state body rates", state.omega)
     if len(state.pos) != 3 or len(state.vel) != 3 or len(state.omega) != 3 or len(state.R) != 3 \
             or any(len(row) != 3 for row in state.R):
         raise ValueError("state: pos, vel, omega must be 3-vectors and R a 3×3 matrix")
+    # Fast path (this runs every control step): a sum of finite floats is finite unless it overflows,
+    # and any nan or inf makes it nan or inf.  The slow per-field check then names the culprit.
+    try:
+        ok = math.isfinite(math.fsum((*state.pos, *state.vel, *state.R[0], *state.R[1], *state.R[2], *state.omega)))
+    except TypeError:
+        ok = False
+    if not ok:
+        _check_finite("state position", state.pos)
+        _check_finite("state velocity", state.vel)
+        _check_finite("state rotation R", [v for row in state.R for v in row])
+        _check_finite("state body rates", state.omega)
+        raise ValueError("state values too large to be physical")
 
 
 def _check_model(model: Model) -> None:
@@ -290,20 +312,22 @@ def barrier_jet(cfg: BarrierConfig, state: VehicleState, model: Model, F: float 
     u = (τx, τy), and ``F`` (the thrust QP's F*) is required.  ``cfg.enabled`` is the caller's business.
     """
     domain, orders = _check_config(cfg)
+    _check_state(state)
+    _check_model(model)
     delta = RELATIVE_DEGREE[cfg.kind]
     if domain == "altitude":
         if F is not None:
             raise ValueError(f"{cfg.kind}: thrust is this barrier's input; pass F=None")
-        jets = [altitude_jet(state, model, o, delta) for o in orders]
+        jets = [_altitude_jet(state, model, o, delta) for o in orders]
     else:
         if F is None:
             raise ValueError(f"{cfg.kind}: the torque-level barriers need the thrust F (= F* of the thrust QP)")
         _check_finite("thrust F", (F,))
         if domain == "tilt":
             # h = R33 − cos θ_max: linear in R33, so h's jet is R33's shifted by a constant.
-            j = tilt_jet(state, model)
+            j = _tilt_jet(state, model)
             return Jet((j.derivs[0] - math.cos(cfg.limit[0]),) + j.derivs[1:], j.drift, j.gain)
-        jets = [lateral_jet(state, model, F, axis, o, delta) for axis, o in enumerate(orders)]
+        jets = [_lateral_jet(state, model, F, axis, o, delta) for axis, o in enumerate(orders)]
     return rectellipse_jet(jets, cfg.center, cfg.limit, cfg.r)
 
 
@@ -336,10 +360,18 @@ def _check_poles(poles) -> tuple[float, ...]:
 
 def ecbf_gains(poles: Sequence[float]) -> tuple[float, ...]:
     """K = (k0, …, k_{δ−1}) with s^δ + k_{δ−1}s^{δ−1} + … + k0 = Π(s + λ_i) (pole placement, paper Def. 2)."""
-    poles = _check_poles(poles)
+    return _gains(_check_poles(poles))
+
+
+def _times_s_plus(c: list[float], lam: float) -> list[float]:
+    """Ascending coefficients of (s + λ)·Σ c_k s^k."""
+    return [lam * c[0]] + [lam * c[k] + c[k - 1] for k in range(1, len(c))] + [c[-1]]
+
+
+def _gains(poles: tuple[float, ...]) -> tuple[float, ...]:
     c = [1.0]                       # ascending coefficients of the product so far
     for lam in poles:
-        c = [lam * c[0]] + [lam * c[k] + c[k - 1] for k in range(1, len(c))] + [c[-1]]
+        c = _times_s_plus(c, lam)
     return tuple(c[:-1])
 
 
@@ -378,12 +410,15 @@ def ecbf_chain(derivs: Sequence[float], poles: Sequence[float]) -> tuple[float, 
     poles = _check_poles(poles)
     if len(poles) != len(derivs):
         raise ValueError(f"ECBF chain: {len(poles)} poles for relative degree {len(derivs)}")
-    c = [1.0]                       # h_i = Σ_j c[j] h^(j)
+    return _chain(tuple(derivs), poles)
+
+
+def _chain(derivs: tuple[float, ...], poles: tuple[float, ...]) -> tuple[float, ...]:
+    c = [1.0]                       # h_i = Σ_j c[j] h^(j), c = coefficients of Π_{k ≤ i}(s + λ_k)
     out = []
-    for i in range(len(derivs)):
-        out.append(math.fsum(cj * dj for cj, dj in zip(c, derivs)))
-        lam = poles[i]
-        c = [lam * c[0]] + [lam * c[k] + c[k - 1] for k in range(1, len(c))] + [c[-1]]
+    for lam in poles:
+        out.append(sum(cj * dj for cj, dj in zip(c, derivs)))
+        c = _times_s_plus(c, lam)
     return tuple(out)
 
 
@@ -443,7 +478,7 @@ def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state:
         poles = _check_poles(poles)
         if len(poles) != delta:
             raise ValueError(f"{cfg.kind}: relative degree {delta} needs {delta} ECBF poles, got {len(poles)}")
-        gains = ecbf_gains(poles)
-        chain = ecbf_chain(jet.derivs, poles)
-    b = jet.drift + math.fsum(k * d for k, d in zip(gains, jet.derivs))
+        gains = _gains(poles)
+        chain = _chain(jet.derivs, poles)
+    b = jet.drift + sum(k * d for k, d in zip(gains, jet.derivs))
     return Constraint(cfg.kind, jet.gain, b, jet.derivs[0], jet.derivs, chain, jet.drift, gains)
