@@ -274,9 +274,10 @@ def test_paper_dropped_square_in_Lf2h_is_fixed():
 
 
 def test_lateral_position_matches_paper_expansion_with_4th_derivatives():
-    """eq:xy-barrier's L_f^k h (paper §IV-C, with its macros expanded) agree with the generic jets; the
-    paper's L_f⁴h has the right coefficients (24, 144, 36, 48, 4) once diag(ẋ)·ẍ in the 144-term reads
-    diag(ẋ)²·ẍ, and its sign on J is +4F/m η3ᵀJ because x⁗ = −(F/m)(J + Lτ)."""
+    """eq:xy-barrier's L_f^k h (paper §IV-C, its macros expanded) agree with the generic jets.  The paper's
+    L_f⁴h has the right coefficients (4, 48, 36, 144, 24) and the right sign on J (+4F/m η3ᵀJ, since
+    x⁗ = −(F/m)(J + Lτ)), but its 144-term drops a square like L_f²h(z) does: it must be
+    −144 η1ᵀ diag(ẋ)² ẍ, i.e. 144 (x−c)ẋ²ẍ/p⁴, not −144 η1ᵀ diag(ẋ) ẍ."""
     rng = random.Random(3)
     for _ in range(20):
         state = make_state([rng.uniform(-2, 2) for _ in range(6)] + [rng.uniform(-1, 1) for _ in range(3)]
@@ -303,6 +304,10 @@ def test_lateral_position_matches_paper_expansion_with_4th_derivatives():
               - 144 * dot(eta(1), mul(sq(v1, 2), v2)) - 24 * dot(eta(0), sq(v1, 4)))
         for got, want in zip(list(jet.derivs[1:]) + [jet.top(tau)], (L1, L2, L3, L4)):
             assert is_close(got, want, 1e-11)
+        # as printed, the paper's 144-term is −144 η1ᵀ diag(ẋ) ẍ (no square on ẋ): off wherever ẋ ∉ {0, 1}
+        printed = L4 + 144 * dot(eta(1), mul(sq(v1, 2), v2)) - 144 * dot(eta(1), mul(v1, v2))
+        if abs(dot(eta(1), mul(sq(v1, 2), v2)) - dot(eta(1), mul(v1, v2))) > 1e-3:
+            assert not is_close(jet.top(tau), printed, 1e-6)
         # paper eq:JL / design: B = [[−R12, R11], [−R22, R21]] maps (p, q) to (Ṙ13, Ṙ23), and det B = R33
         R, (pp, qq, _) = state.R, state.omega
         m = ODD_MODEL.mass
@@ -422,7 +427,7 @@ def test_centre_line_reduces_ecbf_to_a_speed_limit_for_r4(state, F, poles):
     at_centre = VehicleState(0.0, (*cfg.center, state.pos[2]), state.vel, state.R, state.omega)
     con = barrier_constraint(cfg, tuple(poles), at_centre, MODEL, F)
     k0 = con.gains[0]
-    assert con.a == (0.0, 0.0) or all(v == 0.0 for v in con.a)
+    assert all(v == 0.0 for v in con.a)
     assert con.derivs == (1.0, 0.0, 0.0, 0.0)
     s = sum((v / p) ** 4 for v, p in zip(state.vel[:2], cfg.limit))
     assert is_close(con.b, k0 - 24 * s, 1e-12)
