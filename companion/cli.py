@@ -58,6 +58,28 @@ def cmd_sim(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from . import process   # the companion's flight path: never imports plant
+
+    cfg, barrier_cfgs = process.load_config(args.config)
+    if args.scenario:
+        scn = load_scenario(args.scenario)
+        barrier_cfgs = barrier_cfgs or scn.barriers
+        profile_name = args.profile or scn.profile
+    else:
+        profile_name = args.profile or "paper"
+    if args.lockstep_wait is not None:
+        cfg.lockstep_wait = args.lockstep_wait
+    profile = load_profile(profile_name)
+    core = process.make_core(profile, cfg, barrier_cfgs, noise_scale=args.noise_scale)
+    gcs = args.gcs if args.gcs is not None else [process.DEFAULT_GCS]
+    print(process.banner(core, args.vehicle, args.commander, gcs), flush=True)
+    proc = process.CompanionProcess(core, args.vehicle, args.commander, gcs,
+                                    log=(lambda *a, **k: None) if args.quiet else print)
+    proc.run()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="safety-companion", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -74,6 +96,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     s.add_argument("--quiet", action="store_true", help="no progress line")
     s.set_defaults(func=cmd_sim)
+
+    r = sub.add_parser("run", help="the safety companion: a MAVLink bump in the wire between commander and vehicle")
+    r.add_argument("--vehicle", default="udpout:127.0.0.1:14560",
+                   help="vehicle link (default udpout:127.0.0.1:14560, the bundled plant's)")
+    r.add_argument("--commander", default="udpout:127.0.0.1:14540",
+                   help="commander link (default udpout:127.0.0.1:14540: MAVSDK listens there, as for PX4 SITL)")
+    r.add_argument("--gcs", action="append", help="GCS link, repeatable (default udpout:127.0.0.1:14550)")
+    r.add_argument("--config", help="companion config TOML ([companion] timeouts/allow, [[barrier]] tables)")
+    r.add_argument("--scenario", help="take the barriers (and profile) from a scenario")
+    r.add_argument("--profile", help="vehicle profile name or TOML (default: the scenario's, else paper)")
+    r.add_argument("--lockstep-wait", type=float, help="s to wait for each tick's nominal (plant in lockstep)")
+    r.add_argument("--noise-scale", type=float, default=1.0, help="scale on the profile's noise for the Kalman filter")
+    r.add_argument("--quiet", action="store_true", help="no periodic counters on stderr")
+    r.set_defaults(func=cmd_run)
     return p
 
 

@@ -159,6 +159,10 @@ class SafetyFilter:
             return None
         return self._step()
 
+    def observe(self, state: VehicleState) -> None:
+        """Take a state estimate without answering it (lockstep: the tick's nominal answers)."""
+        self._state = state
+
     @property
     def state(self) -> VehicleState | None:
         return self._state

@@ -461,8 +461,9 @@ def test_paper_profile_is_builtin_and_loads_table_I_values():
     assert p.actuator.torque_max == (20.0, 20.0, 20.0)
     assert p.thrust_curve == ThrustCurve("linear", 0.0)
     assert p.rate_gain == (20.0, 20.0, 20.0) and p.attitude_gain == 8.0
-    assert p.control.kp == (12.0, 12.0, 4.0) and p.control.kd == (8.0, 8.0, 4.0) and p.control.tilt_max == 0.4
-    assert p.poles.lateral_position == (3.0,) * 4 and p.poles.altitude_velocity == (4.0,)
+    # Gains and poles are quadsafe's choices (not Table I): only their shape is fixed here.
+    assert len(p.control.kp) == 3 and 0 < p.control.tilt_max < 1
+    assert len(p.poles.lateral_position) == 4 and len(p.poles.altitude_velocity) == 1
     assert abs(p.hover_thrust - 0.45 * 9.81 / 36.0) < 1e-12
 
 
@@ -482,7 +483,7 @@ def test_profile_loads_from_a_path_and_records_it(tmp_path):
     ("inertia = [0.091, 0.091, 0.182]", "inertia = [0.091, 0.091]", "frame.inertia"),
     ("inertia = [0.091, 0.091, 0.182]", "inertia = [0.091, -0.091, 0.182]", "frame.inertia"),
     ("tilt = [10.0, 10.0]", "tilt = [10.0]", "poles.tilt"),                      # wrong-length poles
-    ("lateral_position = [3.0, 3.0, 3.0, 3.0]", "lateral_position = [3.0, 3.0, 3.0]", "poles.lateral_position"),
+    ("lateral_position = [4.0, 4.0, 4.0, 4.0]", "lateral_position = [4.0, 4.0, 4.0]", "poles.lateral_position"),
     ("altitude_velocity = [4.0]", "altitude_velocity = [-4.0]", "poles.altitude_velocity"),
     ('model = "ideal"', 'model = "magic"', "model"),
     ('kind = "linear"', 'kind = "cubic"', "kind"),

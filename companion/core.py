@@ -1,0 +1,385 @@
+"""The companion's decision logic, sans I/O (design.md §7; h11's shape).
+
+:class:`CompanionCore` is fed decoded MAVLink messages — with their raw bytes, which side they
+came from and a monotonic wall time — and returns what to send where.  It owns no socket, no
+thread and no clock: :mod:`companion.process` is the thin UDP shell around it, and tests drive it
+directly.  What it does (issue 4):
+
+* **Routing** like mavlink-router: vehicle → every ground endpoint, ground → vehicle, raw bytes
+  unchanged (ids kept), except nominal SET_ATTITUDE_TARGET, which is *replaced* by the safe one.
+  Setpoints that would bypass the barriers (SET_POSITION_TARGET_*, SET_ACTUATOR_CONTROL_TARGET,
+  MANUAL_CONTROL, RC_CHANNELS_OVERRIDE) are refused unless configured through.
+* **Its own component** (vehicle's sysid, component 191): HEARTBEAT as ONBOARD_CONTROLLER,
+  STATUSTEXT on intervention start/stop, infeasibility and failsafes, NAMED_VALUE_FLOAT with each
+  active barrier's h, and the parameter protocol for every barrier setting.
+* **Estimation**: ATTITUDE + LOCAL_POSITION_NED → Kalman filter (commands sent = known input).
+* **The safety loop at telemetry rate** (design §5): every new state estimate is answered with a
+  fresh safe command from the newest nominal, and every nominal is answered at once.  In lockstep
+  (``lockstep_wait`` > 0) a tick is answered once, by the nominal stamped for it, or after the
+  wait from the held nominal, so that the loop stays deterministic.
+* **Failsafes**: nominal silent for ``QS_CMD_TMO`` s of vehicle time → a braking hold through the
+  barriers; telemetry silent for ``QS_TLM_TMO`` s of wall time → an open-loop level attitude at
+  hover thrust (nothing better can be done blind).  Both report and resume by themselves.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from mavlink_msgs.attitude import euler_to_quat
+from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
+from mavlink_msgs.messages import (RATES_IGNORE, AttitudeTarget, heartbeat, param_id, param_value,
+                                   statustext)
+from mavlink_msgs.profile import Profile
+
+from .config import BarrierSet, KIND_CODES
+from .estimator import StateEstimator
+from .nominal import RateCommand, nominal_command
+from .safety_filter import FilterRecord, SafetyFilter, certify
+from .state import Model, VehicleState
+
+VEHICLE, GROUND = "vehicle", "ground"
+BYPASS_SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
+                    "SET_ACTUATOR_CONTROL_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE")
+PARAM_MSGS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
+NAMED_VALUE_PERIOD = 0.25    # s: barrier h at 4 Hz ("a few Hz")
+HEARTBEAT_PERIOD = 1.0
+INTERVENE_QUIET = 0.5        # s without intervening before "stopped intervening" is said
+STATUSTEXT_MIN_GAP = 1.0     # s between repeats of one kind of complaint
+
+
+@dataclass
+class Out:
+    """Something to send: raw bytes forwarded unchanged, or a message the companion encodes."""
+    to: str                  # VEHICLE | GROUND
+    raw: bytes | None = None
+    msg: object | None = None
+
+
+@dataclass
+class CoreCounters:
+    to_vehicle: int = 0          # forwarded unchanged
+    to_ground: int = 0
+    nominal: int = 0             # nominal setpoints received (replaced, never forwarded)
+    safe_sent: int = 0
+    refused_bypass: int = 0
+    refused_setpoint: int = 0    # invalid or unsupported SET_ATTITUDE_TARGET
+    wrong_target: int = 0
+    holds: int = 0               # failsafe hold commands sent
+    blind_holds: int = 0
+    params_set: int = 0
+    params_refused: int = 0
+    infeasible: int = 0
+    intervened: int = 0
+
+
+@dataclass
+class CoreConfig:
+    cmd_timeout: float = 0.5         # s of vehicle time without a nominal → braking hold
+    tlm_timeout: float = 0.5         # s of wall time without telemetry → blind level hold
+    lockstep_wait: float = 0.0       # s of wall time to wait for a tick's nominal (0: not lockstep)
+    allow: tuple[str, ...] = ()      # bypass setpoints let through (names from BYPASS_SETPOINTS)
+
+
+class CompanionCore:
+    def __init__(self, profile: Profile, barriers: BarrierSet, config: CoreConfig | None = None,
+                 *, noise_scale: float = 1.0):
+        self.profile = profile
+        self.barriers = barriers
+        self.cfg = config or CoreConfig()
+        self.model = Model.from_profile(profile)
+        self.filter = SafetyFilter(profile, barriers, nominal_timeout=self.cfg.cmd_timeout)
+        self.estimator = StateEstimator(profile, noise_scale=noise_scale)
+        self.counters = CoreCounters()
+        self.system_id = 1                    # learnt from the autopilot's HEARTBEAT
+        self.autopilot: int | None = None
+        self.engaged = False                  # a commander has sent nominals: we command the vehicle
+        self.hold: str | None = None          # None | "commander" | "telemetry"
+        self._hold_ref: tuple | None = None   # (position, yaw) held by the braking hold
+        self._att_t = self._pos_t = None      # stamps of the newest ATTITUDE / LOCAL_POSITION_NED
+        self._unpaired = 0                    # telemetry streams at different stamps: step on ATTITUDE
+        self._last_tlm_wall: float | None = None
+        self._last_tick_t: float | None = None
+        self._pending_tick: float | None = None   # lockstep: tick waiting for its nominal
+        self._pending_deadline = 0.0
+        self._nominal_stamp = -math.inf       # time_boot_ms/1000 of the newest nominal
+        self._next_hb = 0.0
+        self._next_nvf = 0.0
+        self._intervening = False
+        self._last_intervention_t = -math.inf
+        self._infeasible_episode = False
+        self._said: dict[str, float] = {}
+        self._next_blind = 0.0
+        self._last_answer: list[Out] = []
+        self.last_record: FilterRecord | None = None
+
+    # -- params -------------------------------------------------------------------------------
+    def param_names(self) -> list[str]:
+        return self.barriers.param_names() + ["QS_CMD_TMO", "QS_TLM_TMO"]
+
+    def get_param(self, name: str) -> float:
+        if name == "QS_CMD_TMO":
+            return self.cfg.cmd_timeout
+        if name == "QS_TLM_TMO":
+            return self.cfg.tlm_timeout
+        return self.barriers.get_param(name)
+
+    def set_param(self, name: str, value: float) -> str | None:
+        if name in ("QS_CMD_TMO", "QS_TLM_TMO"):
+            if not (math.isfinite(value) and 0.05 <= value <= 30.0):
+                return f"{name}: must be within 0.05 .. 30 s, got {value}"
+            if name == "QS_CMD_TMO":
+                self.cfg.cmd_timeout = value
+                self.filter.nominal_timeout = value
+            else:
+                self.cfg.tlm_timeout = value
+            return None
+        return self.barriers.set_param(name, value)
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _say(self, severity: int, text: str, key: str | None = None, now: float = 0.0) -> list[Out]:
+        """STATUSTEXT to the ground (rate-limited per key)."""
+        if key is not None:
+            if now - self._said.get(key, -math.inf) < STATUSTEXT_MIN_GAP:
+                return []
+            self._said[key] = now
+        return [Out(GROUND, msg=m) for m in statustext(severity, "QS: " + text)]
+
+    def _ours(self, msg) -> bool:
+        tc = getattr(msg, "target_component", None)
+        return getattr(msg, "target_system", None) in (0, self.system_id) and tc == COMP_ONBOARD_COMPUTER
+
+    # -- from the vehicle ----------------------------------------------------------------------
+    def from_vehicle(self, msg, raw: bytes, now: float) -> list[Out]:
+        out = [Out(GROUND, raw=raw)]
+        self.counters.to_ground += 1
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT" and msg.get_srcComponent() == COMP_AUTOPILOT:
+            self.system_id = msg.get_srcSystem()
+            self.autopilot = msg.autopilot
+            return out
+        if mtype == "ATTITUDE":
+            t = msg.time_boot_ms / 1000.0
+            if self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
+                                              (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
+                self._att_t = t
+                self._last_tlm_wall = now
+                if self._pos_t != t:
+                    self._unpaired += 1
+                if self._pos_t == t or self._unpaired > 3:
+                    out += self._on_tick(t, now)
+        elif mtype == "LOCAL_POSITION_NED":
+            t = msg.time_boot_ms / 1000.0
+            if self.estimator.update_position(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)):
+                self._pos_t = t
+                self._last_tlm_wall = now
+                if self._att_t == t:
+                    self._unpaired = 0
+                    out += self._on_tick(t, now)
+        return out
+
+    def _on_tick(self, t: float, now: float) -> list[Out]:
+        """A complete new state estimate: the safety loop runs at telemetry rate (design §5)."""
+        if not self.estimator.ready:
+            return []
+        if t == self._last_tick_t:
+            # The same tick again (a lockstep plant re-sends it when our answer was lost).
+            return list(self._last_answer) if self._pending_tick is None else []
+        self._last_tick_t = t
+        out = []
+        if self.hold == "telemetry":
+            self.hold = None
+            out += self._say(mavlink.MAV_SEVERITY_NOTICE, "telemetry back: resuming")
+        state = self.estimator.state()
+        self.filter.observe(state)
+        if not self.engaged:
+            return out
+        if self.cfg.lockstep_wait > 0 and self._nominal_stamp < t and self.hold is None:
+            # Lockstep: the pilot answers each tick; wait for that nominal before answering.
+            self._pending_tick, self._pending_deadline = t, now + self.cfg.lockstep_wait
+            return out
+        return out + self._answer_state(state, now)
+
+    def _answer_state(self, state: VehicleState, now: float) -> list[Out]:
+        self._pending_tick = None
+        res = self.filter.on_state(state)
+        if res is None:                      # nominal stale: the commander is silent
+            return self._commander_hold(state, now)
+        out = []
+        if self.hold == "commander":
+            self.hold = None
+            out += self._say(mavlink.MAV_SEVERITY_NOTICE, "commander back: resuming")
+        return out + self._send_safe(*res, state.t, now)
+
+    def _commander_hold(self, state: VehicleState, now: float) -> list[Out]:
+        out = []
+        if self.hold != "commander":
+            self.hold = "commander"
+            R = state.R
+            self._hold_ref = (state.pos, math.atan2(R[1][0], R[0][0]))
+            out += self._say(mavlink.MAV_SEVERITY_WARNING,
+                             f"commander silent > {self.cfg.cmd_timeout:g} s: braking hold")
+        pos, yaw = self._hold_ref
+        # A braking hold: the nominal cascade toward the hold point at zero velocity, then the
+        # same barriers as any other command (the hold must stay inside the set too).
+        nom = nominal_command(state, pos, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), yaw, self.profile.control,
+                              self.model, self.profile.actuator.thrust_max)
+        safe, rec = certify(state, nom, self.barriers, self.profile, self.model)
+        self.counters.holds += 1
+        return out + self._send_safe(safe, rec, state.t, now)
+
+    def _send_safe(self, safe: RateCommand, rec: FilterRecord, t: float, now: float) -> list[Out]:
+        self.last_record = rec
+        thrust = self.profile.thrust_curve.to_normalized(safe.F, self.profile.actuator.thrust_max)
+        sp = AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=int(round(t * 1000)),
+                                         target_system=self.system_id, target_component=COMP_AUTOPILOT)
+        self.estimator.command_sent(self.profile.thrust_curve.to_newtons(thrust, self.profile.actuator.thrust_max),
+                                    (safe.p, safe.q, safe.r))
+        self.counters.safe_sent += 1
+        out = [Out(VEHICLE, msg=sp.to_msg())]
+        self._last_answer = list(out)
+        # Reporting: intervention episodes and infeasibility (each said once per episode).
+        if rec.intervened:
+            self.counters.intervened += 1
+            self._last_intervention_t = t
+            if not self._intervening:
+                self._intervening = True
+                kinds = ",".join(KIND_CODES[b.kind] for b in rec.barriers if b.active) or "limits"
+                out += self._say(mavlink.MAV_SEVERITY_INFO, f"intervening ({kinds})")
+        elif self._intervening and t - self._last_intervention_t > INTERVENE_QUIET:
+            self._intervening = False
+            out += self._say(mavlink.MAV_SEVERITY_INFO, "stopped intervening")
+        if rec.infeasible:
+            self.counters.infeasible += 1
+            if not self._infeasible_episode:
+                self._infeasible_episode = True
+                relaxed = ",".join(KIND_CODES[b.kind] for b in rec.barriers if b.relaxed)
+                out += self._say(mavlink.MAV_SEVERITY_WARNING,
+                                 f"QP infeasible ({rec.thrust_status}/{rec.torque_status}), relaxed {relaxed or '-'}")
+        else:
+            self._infeasible_episode = False
+        return out
+
+    # -- from the ground (commander, GCS) ------------------------------------------------------
+    def from_ground(self, msg, raw: bytes, now: float) -> list[Out]:
+        mtype = msg.get_type()
+        if mtype == "SET_ATTITUDE_TARGET":
+            return self._on_setpoint(msg, now)
+        if mtype in BYPASS_SETPOINTS and mtype not in self.cfg.allow:
+            self.counters.refused_bypass += 1
+            return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {mtype}: it would bypass the barriers",
+                             key=mtype, now=now)
+        if mtype in PARAM_MSGS and self._ours(msg):
+            return self._on_param(msg)
+        if mtype in ("COMMAND_LONG", "COMMAND_INT") and self._ours(msg):
+            ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0,
+                                                      msg.get_srcSystem(), msg.get_srcComponent())
+            return [Out(GROUND, msg=ack)]
+        out = [Out(VEHICLE, raw=raw)]
+        self.counters.to_vehicle += 1
+        if mtype == "PARAM_REQUEST_LIST" and getattr(msg, "target_component", None) == 0:
+            out += self._on_param(msg)     # broadcast: the vehicle answers, and so do we
+        return out
+
+    def _on_setpoint(self, msg, now: float) -> list[Out]:
+        if msg.target_system not in (self.system_id, 0):
+            self.counters.wrong_target += 1
+            return self._say(mavlink.MAV_SEVERITY_WARNING,
+                             f"refused SET_ATTITUDE_TARGET for system {msg.target_system}", key="target", now=now)
+        sp = AttitudeTarget.from_msg(msg)
+        why = sp.validate()
+        if why is None and not sp.is_rates_thrust:
+            why = f"type_mask {sp.type_mask}: only thrust + body rates (type_mask 128) can be made safe"
+        if why is not None:
+            self.counters.refused_setpoint += 1
+            return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused setpoint: {why}", key="setpoint", now=now)
+        self.counters.nominal += 1
+        F = self.profile.thrust_curve.to_newtons(sp.thrust, self.profile.actuator.thrust_max)
+        nominal = RateCommand(F, *sp.rates)
+        stamp = sp.time_boot_ms / 1000.0
+        self._nominal_stamp = stamp
+        self.engaged = True
+        # The nominal's age is judged on the vehicle's clock: now = the newest telemetry time.
+        t_vehicle = self._last_tick_t if self._last_tick_t is not None else 0.0
+        res = self.filter.on_nominal(nominal, t_vehicle)
+        if res is None:
+            return []
+        if self._pending_tick is not None and stamp < self._pending_tick:
+            return []                          # lockstep: an older tick's nominal; keep waiting
+        self._pending_tick = None
+        out = []
+        if self.hold == "commander":
+            self.hold = None
+            out += self._say(mavlink.MAV_SEVERITY_NOTICE, "commander back: resuming")
+        if self.hold == "telemetry":
+            return out
+        st = self.filter.state
+        return out + self._send_safe(*res, st.t, now)
+
+    def _on_param(self, msg) -> list[Out]:
+        names = self.param_names()
+        mtype = msg.get_type()
+        if mtype == "PARAM_REQUEST_LIST":
+            return [Out(GROUND, msg=param_value(n, self.get_param(n), i, len(names))) for i, n in enumerate(names)]
+        if mtype == "PARAM_REQUEST_READ":
+            name = param_id(msg) if msg.param_index < 0 else (
+                names[msg.param_index] if 0 <= msg.param_index < len(names) else "")
+            if name not in names:
+                return self._say(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name or msg.param_index!r}")
+            return [Out(GROUND, msg=param_value(name, self.get_param(name), names.index(name), len(names)))]
+        name = param_id(msg)            # PARAM_SET
+        if name not in names:
+            self.counters.params_refused += 1
+            return self._say(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name!r}")
+        why = self.set_param(name, float(msg.param_value))
+        out = []
+        if why:
+            self.counters.params_refused += 1
+            out += self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {why}")
+        else:
+            self.counters.params_set += 1
+        # The protocol answers a PARAM_SET with the value now in force (the old one if refused).
+        return out + [Out(GROUND, msg=param_value(name, self.get_param(name), names.index(name), len(names)))]
+
+    # -- periodic --------------------------------------------------------------------------------
+    def tick(self, now: float) -> list[Out]:
+        """Call often (every loop turn): heartbeats, barrier values, lockstep deadline, telemetry failsafe."""
+        out: list[Out] = []
+        if now >= self._next_hb:
+            self._next_hb = now + HEARTBEAT_PERIOD
+            hb = heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                           system_status=mavlink.MAV_STATE_ACTIVE)
+            out += [Out(GROUND, msg=hb), Out(VEHICLE, msg=hb)]
+        if now >= self._next_nvf and self.last_record is not None:
+            self._next_nvf = now + NAMED_VALUE_PERIOD
+            ms = int(round(self.last_record.t * 1000)) & 0xFFFFFFFF
+            for b in self.last_record.barriers:
+                out.append(Out(GROUND, msg=mavlink.MAVLink_named_value_float_message(
+                    ms, f"QS_h_{KIND_CODES[b.kind]}".encode(), float(b.h))))
+        if self._pending_tick is not None and now >= self._pending_deadline:
+            out += self._answer_state(self.filter.state, now)
+        if (self.engaged and self._last_tlm_wall is not None
+                and now - self._last_tlm_wall > self.cfg.tlm_timeout):
+            out += self._blind_hold(now)
+        return out
+
+    def _blind_hold(self, now: float) -> list[Out]:
+        """No telemetry: no state to make a command safe with.  Level the vehicle at hover thrust
+        through its own attitude loop (type_mask: rates ignored, attitude + thrust used)."""
+        out = []
+        if self.hold != "telemetry":
+            self.hold = "telemetry"
+            out += self._say(mavlink.MAV_SEVERITY_CRITICAL,
+                             f"telemetry silent > {self.cfg.tlm_timeout:g} s: blind level hold")
+            self._next_blind = 0.0
+        if now < self._next_blind:
+            return out
+        self._next_blind = now + 0.05           # 20 Hz: above every autopilot's offboard timeout rate
+        yaw = self._hold_ref[1] if self._hold_ref else 0.0
+        st = self.filter.state
+        if st is not None:
+            yaw = math.atan2(st.R[1][0], st.R[0][0])
+        sp = AttitudeTarget(int(round((self._last_tick_t or 0.0) * 1000)), RATES_IGNORE, euler_to_quat(0.0, 0.0, yaw),
+                            (0.0, 0.0, 0.0), self.profile.hover_thrust, self.system_id, COMP_AUTOPILOT)
+        self.counters.blind_holds += 1
+        return out + [Out(VEHICLE, msg=sp.to_msg())]

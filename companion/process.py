@@ -1,0 +1,150 @@
+"""``safety-companion run``: the UDP shell around :class:`companion.core.CompanionCore`.
+
+One loop, no threads: wait until a socket is readable (or the next periodic duty is due), drain
+every link completely (``Link.recv``), hand each message to the core, send what it returns, and
+let the core do its periodic work.  The companion's own messages go out from the vehicle's system
+id and component 191; forwarded bytes go out exactly as they came in.
+
+Config file (``--config FILE``, TOML; strict)::
+
+    [companion]
+    cmd_timeout = 0.5        # s of vehicle time without a nominal -> braking hold (QS_CMD_TMO)
+    tlm_timeout = 0.5        # s of wall time without telemetry -> blind level hold (QS_TLM_TMO)
+    lockstep_wait = 0.0      # s to wait for each tick's nominal when the plant runs in lockstep
+    allow = []               # bypass setpoints to let through, e.g. ["MANUAL_CONTROL"]
+
+    [[barrier]]              # as in scenario files (mavlink_msgs/scenario.py)
+    kind = "lateral_position"
+    center = [0, 0]
+    limit = [2, 2]
+"""
+from __future__ import annotations
+
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+from mavlink_msgs.dialect import COMP_ONBOARD_COMPUTER
+from mavlink_msgs.link import Link, wait_any
+from mavlink_msgs.profile import ProfileError, _num, check_keys
+from mavlink_msgs.scenario import _barrier
+
+from .config import BarrierSet
+from .core import BYPASS_SETPOINTS, GROUND, VEHICLE, CompanionCore, CoreConfig
+
+DEFAULT_VEHICLE = "udpout:127.0.0.1:14560"     # the bundled plant's default (udpin:127.0.0.1:14560)
+DEFAULT_COMMANDER = "udpout:127.0.0.1:14540"   # like PX4 SITL: MAVSDK listens on 14540
+DEFAULT_GCS = "udpout:127.0.0.1:14550"         # QGroundControl / MAVProxy listen on 14550
+REPORT_PERIOD = 5.0
+
+
+def load_config(path: str | None) -> tuple[CoreConfig, tuple]:
+    """(core config, barrier configs) from a config file; defaults without one."""
+    if path is None:
+        return CoreConfig(), ()
+    p = Path(path)
+    if not p.is_file():
+        raise ProfileError(f"config {path!r}: no such file")
+    try:
+        data = tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ProfileError(f"{path}: not valid TOML: {e}") from None
+    check_keys(path, data, set(), {"companion", "barrier"})
+    c = data.get("companion", {})
+    check_keys(f"{path} [companion]", c, set(), {"cmd_timeout", "tlm_timeout", "lockstep_wait", "allow"})
+    allow = c.get("allow", [])
+    if not isinstance(allow, list) or any(a not in BYPASS_SETPOINTS for a in allow):
+        raise ProfileError(f"{path} [companion].allow: expected names from {list(BYPASS_SETPOINTS)}, got {allow!r}")
+    cfg = CoreConfig(_num("cmd_timeout", c.get("cmd_timeout", 0.5), positive=True),
+                     _num("tlm_timeout", c.get("tlm_timeout", 0.5), positive=True),
+                     _num("lockstep_wait", c.get("lockstep_wait", 0.0), nonneg=True), tuple(allow))
+    barriers = tuple(_barrier(i, b, path) for i, b in enumerate(data.get("barrier", [])))
+    return cfg, barriers
+
+
+class CompanionProcess:
+    def __init__(self, core: CompanionCore, vehicle: str, commander: str, gcs: list[str], *, log=print):
+        self.core = core
+        sid = core.system_id
+        self.vehicle = Link(vehicle, sid, COMP_ONBOARD_COMPUTER)
+        self.ground = [Link(c, sid, COMP_ONBOARD_COMPUTER) for c in [commander, *gcs]]
+        self.encoder = self.vehicle.encoder        # one sequence for all our own messages
+        self.log = log
+        self._next_report = 0.0
+        self.running = True
+
+    def dispatch(self, outs) -> None:
+        for o in outs:
+            if o.msg is not None:
+                self.encoder.srcSystem = self.core.system_id
+                data = o.msg.pack(self.encoder)
+            else:
+                data = o.raw
+            if o.to == VEHICLE:
+                self.vehicle.send_bytes(data)
+            else:
+                for g in self.ground:
+                    g.send_bytes(data)
+
+    def step(self, timeout: float = 0.01) -> None:
+        links = [self.vehicle, *self.ground]
+        wait_any(links, timeout)
+        now = time.monotonic()
+        for r in self.vehicle.recv():
+            self.dispatch(self.core.from_vehicle(r.msg, r.raw, now))
+        for g in self.ground:
+            for r in g.recv():
+                self.dispatch(self.core.from_ground(r.msg, r.raw, now))
+        self.dispatch(self.core.tick(time.monotonic()))
+        if now >= self._next_report:
+            self._next_report = now + REPORT_PERIOD
+            self.report()
+
+    def bad_input(self) -> dict[str, int]:
+        links = [self.vehicle, *self.ground]
+        return {"bad_data": sum(l.stats.bad_data for l in links), "truncated": sum(l.stats.truncated for l in links)}
+
+    def report(self) -> None:
+        c = self.core.counters
+        b = self.bad_input()
+        self.log(f"[companion] safe sent {c.safe_sent}, nominal {c.nominal}, intervened {c.intervened}, "
+                 f"infeasible {c.infeasible}, holds {c.holds}/{c.blind_holds} blind, refused: bypass "
+                 f"{c.refused_bypass} setpoint {c.refused_setpoint} target {c.wrong_target}, "
+                 f"bad data {b['bad_data']} truncated {b['truncated']}", file=sys.stderr)
+
+    def run(self) -> None:
+        try:
+            while self.running:
+                self.step()
+        finally:
+            self.report()
+            for l in [self.vehicle, *self.ground]:
+                l.close()
+
+
+def banner(core: CompanionCore, vehicle: str, commander: str, gcs: list[str]) -> str:
+    lines = [f"safety-companion: guarding {core.profile.name!r} ({core.profile.actuator.model} actuators)",
+             f"  vehicle   {vehicle}", f"  commander {commander}"]
+    lines += [f"  gcs       {g}" for g in gcs]
+    act = core.barriers.active()
+    if not act:
+        lines.append("  barriers: none enabled (commands pass the actuator limits only)")
+    for b in act:
+        c = b.cfg
+        lines.append(f"  barrier {c.kind}: centre {list(c.center)} limit ±{list(c.limit)} r={c.r} poles {list(b.poles)}")
+    cfg = core.cfg
+    lines.append(f"  failsafes: commander silent > {cfg.cmd_timeout:g} s -> braking hold; "
+                 f"telemetry silent > {cfg.tlm_timeout:g} s -> blind level hold")
+    lines.append("  refused setpoints: " + ", ".join(s for s in BYPASS_SETPOINTS if s not in cfg.allow))
+    if cfg.lockstep_wait:
+        lines.append(f"  lockstep: waiting up to {cfg.lockstep_wait:g} s for each tick's nominal")
+    return "\n".join(lines)
+
+
+def make_core(profile, cfg: CoreConfig, barrier_configs, noise_scale: float = 1.0) -> CompanionCore:
+    return CompanionCore(profile, BarrierSet(profile, barrier_configs), cfg, noise_scale=noise_scale)
+
+
+__all__ = ["CompanionProcess", "load_config", "make_core", "banner", "DEFAULT_VEHICLE", "DEFAULT_COMMANDER",
+           "DEFAULT_GCS", "GROUND"]
