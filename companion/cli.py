@@ -1,6 +1,7 @@
 """``safety-companion``: the companion's command line.
 
     safety-companion sim --scenario NAME|FILE|all [--out DIR] [--no-filter] [--noise none|X] ...
+    safety-companion fly --connect CONN --scenario NAME|FILE [--rate-hz tick|HZ] [--duration S] ...
 
 Bad profiles, scenarios or options are a clear message on stderr and exit status 2.
 """
@@ -8,11 +9,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from mavlink_msgs.profile import ProfileError, load_profile
 from mavlink_msgs.scenario import builtin_scenarios, load_scenario
 
+DEFAULT_FLY_CONNECT = "udpin:127.0.0.1:14540"   # MAVSDK's offboard port (it listens: udpin://:14540)
 PAPER_EXPERIMENTS = ("altitude", "lateral-position", "lateral-velocity", "unified")
 
 
@@ -80,6 +83,51 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _rate(value: str) -> float | None:
+    if value == "tick":
+        return None
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rate-hz takes 'tick' or a rate > 0, got {value!r}") from None
+    if not (x > 0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"--rate-hz takes 'tick' or a rate > 0, got {value!r}")
+    return x
+
+
+def _seconds(value: str) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {value!r}") from None
+    if not (x > 0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {value!r}")
+    return x
+
+
+def cmd_fly(args) -> int:
+    from mavlink_msgs.link import Link
+
+    from . import pilot   # the offboard app: nominal cascade over MAVLink, no barriers
+
+    scn = load_scenario(args.scenario)
+    profile = load_profile(args.profile or scn.profile)
+    p = pilot.Pilot(scn, profile, target_system=args.target_system, rate_hz=args.rate_hz,
+                    duration=args.duration, connect_timeout=args.connect_timeout,
+                    telemetry_timeout=args.telemetry_timeout, now=time.monotonic())
+    try:
+        link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
+    except OSError as e:
+        raise ValueError(f"--connect {args.connect}: {e}") from None
+    with link:
+        if not args.quiet:
+            rate = "every telemetry tick" if args.rate_hz is None else f"{args.rate_hz:g} Hz of vehicle time"
+            print(f"fly: {scn.name} ({profile.name} profile, {p.duration:g} s) on {args.connect} as "
+                  f"{pilot.SYSTEM_ID}/{pilot.COMPONENT_ID}, target system {args.target_system}, "
+                  f"answering {rate}", file=sys.stderr, flush=True)
+        return pilot.fly(p, link, quiet=args.quiet)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="safety-companion", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -96,6 +144,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     s.add_argument("--quiet", action="store_true", help="no progress line")
     s.set_defaults(func=cmd_sim)
+
+    f = sub.add_parser("fly", help="fly a scenario's reference with the nominal cascade over MAVLink "
+                       "(an offboard app that arms and switches mode like MAVSDK; no barriers)")
+    f.add_argument("--connect", default=DEFAULT_FLY_CONNECT,
+                   help=f"pymavlink-style link (default {DEFAULT_FLY_CONNECT}, where MAVSDK listens; "
+                   "a bare plant: udpout:127.0.0.1:14560)")
+    f.add_argument("--scenario", required=True,
+                   help=f"built-in ({', '.join(builtin_scenarios())}) or a TOML file: reference and timed events")
+    f.add_argument("--rate-hz", type=_rate, default=None, metavar="tick|HZ",
+                   help="'tick' (default): answer every telemetry tick (keeps lockstep deterministic); "
+                   "HZ: only ticks >= 1/HZ s of vehicle time apart")
+    f.add_argument("--duration", type=_seconds, help="s of scenario time (default: the scenario's)")
+    f.add_argument("--profile", help="vehicle profile name or TOML file (default: the scenario's)")
+    f.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
+    f.add_argument("--connect-timeout", type=_seconds, default=10.0,
+                   help="wall s to wait for the autopilot's HEARTBEAT (default 10)")
+    f.add_argument("--telemetry-timeout", type=_seconds, default=3.0,
+                   help="wall s of silent telemetry before giving up (default 3)")
+    f.add_argument("--quiet", action="store_true", help="no progress lines")
+    f.set_defaults(func=cmd_fly)
 
     r = sub.add_parser("run", help="the safety companion: a MAVLink bump in the wire between commander and vehicle")
     r.add_argument("--vehicle", default="udpout:127.0.0.1:14560",
