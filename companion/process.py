@@ -29,6 +29,7 @@ from mavlink_msgs.dialect import COMP_ONBOARD_COMPUTER
 from mavlink_msgs.link import Link, wait_any
 from mavlink_msgs.profile import ProfileError, _num, check_keys
 from mavlink_msgs.scenario import _barrier
+from mavlink_msgs.tlog import TlogWriter
 
 from .config import BarrierSet
 from .core import BYPASS_SETPOINTS, GROUND, VEHICLE, CompanionCore, CoreConfig
@@ -64,8 +65,11 @@ def load_config(path: str | None) -> tuple[CoreConfig, tuple]:
 
 
 class CompanionProcess:
-    def __init__(self, core: CompanionCore, vehicle: str, commander: str, gcs: list[str], *, log=print):
+    def __init__(self, core: CompanionCore, vehicle: str, commander: str, gcs: list[str], *, log=print,
+                 tlog: str | None = None):
         self.core = core
+        # Every frame the companion receives or sends, both directions, as MAVProxy's .tlog does.
+        self.tlog = TlogWriter(tlog) if tlog else None
         sid = core.system_id
         self.vehicle = Link(vehicle, sid, COMP_ONBOARD_COMPUTER)
         self.ground = [Link(c, sid, COMP_ONBOARD_COMPUTER) for c in [commander, *gcs]]
@@ -81,6 +85,8 @@ class CompanionProcess:
                 data = o.msg.pack(self.encoder)
             else:
                 data = o.raw
+            if self.tlog and o.msg is not None:
+                self.tlog.write(data)
             if o.to == VEHICLE:
                 self.vehicle.send_bytes(data)
             else:
@@ -91,10 +97,15 @@ class CompanionProcess:
         links = [self.vehicle, *self.ground]
         wait_any(links, timeout)
         now = time.monotonic()
+        tlog = self.tlog
         for r in self.vehicle.recv():
+            if tlog:
+                tlog.write(r.raw)
             self.dispatch(self.core.from_vehicle(r.msg, r.raw, now))
         for g in self.ground:
             for r in g.recv():
+                if tlog:
+                    tlog.write(r.raw)
                 self.dispatch(self.core.from_ground(r.msg, r.raw, now))
         self.dispatch(self.core.tick(time.monotonic()))
         if now >= self._next_report:
@@ -121,6 +132,8 @@ class CompanionProcess:
             self.report()
             for l in [self.vehicle, *self.ground]:
                 l.close()
+            if self.tlog:
+                self.tlog.close()
 
 
 def banner(core: CompanionCore, vehicle: str, commander: str, gcs: list[str]) -> str:
