@@ -79,7 +79,8 @@ def cmd_run(args) -> int:
     gcs = args.gcs if args.gcs is not None else [process.DEFAULT_GCS]
     print(process.banner(core, args.vehicle, args.commander, gcs), flush=True)
     proc = process.CompanionProcess(core, args.vehicle, args.commander, gcs,
-                                    log=(lambda *a, **k: None) if args.quiet else print, tlog=args.tlog)
+                                    log=(lambda *a, **k: None) if args.quiet else print, tlog=args.tlog,
+                                    records=args.records)
     # SIGTERM (a supervisor, the demo) stops the loop cleanly: counters said, tlog flushed.
     signal.signal(signal.SIGTERM, lambda *_: setattr(proc, "running", False))
     proc.run()
@@ -180,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--lockstep-wait", type=float, help="s to wait for each tick's nominal (plant in lockstep)")
     r.add_argument("--noise-scale", type=float, default=1.0, help="scale on the profile's noise for the Kalman filter")
     r.add_argument("--tlog", help="write every frame received and sent (both directions) to this .tlog")
+    r.add_argument("--records", help="write one CSV row per safe command (barrier h, margins, intervention, solve time)")
     r.add_argument("--quiet", action="store_true", help="no periodic counters on stderr")
     r.set_defaults(func=cmd_run)
     return p

@@ -31,7 +31,7 @@ from mavlink_msgs.profile import ProfileError, _num, check_keys
 from mavlink_msgs.scenario import _barrier
 from mavlink_msgs.tlog import TlogWriter
 
-from .config import BarrierSet
+from .config import KIND_CODES, BarrierSet
 from .core import BYPASS_SETPOINTS, GROUND, VEHICLE, CompanionCore, CoreConfig
 
 DEFAULT_VEHICLE = "udpout:127.0.0.1:14560"     # the bundled plant's default (udpin:127.0.0.1:14560)
@@ -66,10 +66,11 @@ def load_config(path: str | None) -> tuple[CoreConfig, tuple]:
 
 class CompanionProcess:
     def __init__(self, core: CompanionCore, vehicle: str, commander: str, gcs: list[str], *, log=print,
-                 tlog: str | None = None):
+                 tlog: str | None = None, records: str | None = None):
         self.core = core
         # Every frame the companion receives or sends, both directions, as MAVProxy's .tlog does.
         self.tlog = TlogWriter(tlog) if tlog else None
+        self.records = RecordLog(records) if records else None
         sid = core.system_id
         self.vehicle = Link(vehicle, sid, COMP_ONBOARD_COMPUTER)
         self.ground = [Link(c, sid, COMP_ONBOARD_COMPUTER) for c in [commander, *gcs]]
@@ -108,6 +109,11 @@ class CompanionProcess:
                     tlog.write(r.raw)
                 self.dispatch(self.core.from_ground(r.msg, r.raw, now))
         self.dispatch(self.core.tick(time.monotonic()))
+        if self.core.new_records:
+            if self.records:
+                for rec, hold in self.core.new_records:
+                    self.records.write(rec, hold)
+            self.core.new_records.clear()
         if now >= self._next_report:
             self._next_report = now + REPORT_PERIOD
             self.report()
@@ -134,6 +140,32 @@ class CompanionProcess:
                 l.close()
             if self.tlog:
                 self.tlog.close()
+            if self.records:
+                self.records.close()
+
+
+class RecordLog:
+    """One CSV row per safe command: what the filter did (the demo's intervention and solve-time figures)."""
+
+    def __init__(self, path: str):
+        self.f = open(path, "w", buffering=1 << 16)
+        cols = ["t", "F_nom", "tau_x_nom", "tau_y_nom", "F", "tau_x", "tau_y", "thrust_status", "torque_status",
+                "intervened", "solve_us", "hold"]
+        for code in KIND_CODES.values():
+            cols += [f"h_{code}", f"margin_{code}", f"relaxed_{code}"]
+        self.f.write(",".join(cols) + "\n")
+
+    def write(self, rec, hold: str) -> None:
+        by_kind = {b.kind: b for b in rec.barriers}
+        vals = [repr(float(rec.t)), *(repr(float(v)) for v in rec.nominal), *(repr(float(v)) for v in rec.safe), rec.thrust_status,
+                rec.torque_status, str(int(rec.intervened)), f"{rec.solve_time * 1e6:.1f}", hold]
+        for kind in KIND_CODES:
+            b = by_kind.get(kind)
+            vals += [repr(float(b.h)), repr(float(b.margin)), str(int(b.relaxed))] if b else ["", "", ""]
+        self.f.write(",".join(vals) + "\n")
+
+    def close(self) -> None:
+        self.f.close()
 
 
 def banner(core: CompanionCore, vehicle: str, commander: str, gcs: list[str]) -> str:
