@@ -112,7 +112,7 @@ class CompanionCore:
         self._next_blind = 0.0
         self._last_answer: list[Out] = []
         self.last_record: FilterRecord | None = None
-        self.new_records: list[tuple[FilterRecord, str]] = []   # (record, hold) for the shell to log; drained by it
+        self.new_records: list[tuple] = []   # (record, hold, state) for the shell to log; drained by it
 
     # -- params -------------------------------------------------------------------------------
     def param_names(self) -> list[str]:
@@ -231,7 +231,7 @@ class CompanionCore:
 
     def _send_safe(self, safe: RateCommand, rec: FilterRecord, t: float, now: float) -> list[Out]:
         self.last_record = rec
-        self.new_records.append((rec, self.hold or ""))
+        self.new_records.append((rec, self.hold or "", self.filter.state))
         thrust = self.profile.thrust_curve.to_normalized(safe.F, self.profile.actuator.thrust_max)
         sp = AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=int(round(t * 1000)),
                                          target_system=self.system_id, target_component=COMP_AUTOPILOT)

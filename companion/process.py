@@ -25,6 +25,7 @@ import time
 import tomllib
 from pathlib import Path
 
+from mavlink_msgs.attitude import rotmat_to_euler
 from mavlink_msgs.dialect import COMP_ONBOARD_COMPUTER
 from mavlink_msgs.link import Link, wait_any
 from mavlink_msgs.profile import ProfileError, _num, check_keys
@@ -111,8 +112,8 @@ class CompanionProcess:
         self.dispatch(self.core.tick(time.monotonic()))
         if self.core.new_records:
             if self.records:
-                for rec, hold in self.core.new_records:
-                    self.records.write(rec, hold)
+                for rec, hold, state in self.core.new_records:
+                    self.records.write(rec, hold, state)
             self.core.new_records.clear()
         if now >= self._next_report:
             self._next_report = now + REPORT_PERIOD
@@ -145,20 +146,23 @@ class CompanionProcess:
 
 
 class RecordLog:
-    """One CSV row per safe command: what the filter did (the demo's intervention and solve-time figures)."""
+    """One CSV row per safe command: what the filter did and on which estimate (the demo's figures)."""
 
     def __init__(self, path: str):
         self.f = open(path, "w", buffering=1 << 16)
         cols = ["t", "F_nom", "tau_x_nom", "tau_y_nom", "F", "tau_x", "tau_y", "thrust_status", "torque_status",
-                "intervened", "solve_us", "hold"]
+                "intervened", "solve_us", "hold", "est_x", "est_y", "est_z", "est_vx", "est_vy", "est_vz",
+                "est_roll", "est_pitch", "est_yaw", "est_p", "est_q", "est_r"]
         for code in KIND_CODES.values():
             cols += [f"h_{code}", f"margin_{code}", f"relaxed_{code}"]
         self.f.write(",".join(cols) + "\n")
 
-    def write(self, rec, hold: str) -> None:
+    def write(self, rec, hold: str, state) -> None:
         by_kind = {b.kind: b for b in rec.barriers}
         vals = [repr(float(rec.t)), *(repr(float(v)) for v in rec.nominal), *(repr(float(v)) for v in rec.safe), rec.thrust_status,
                 rec.torque_status, str(int(rec.intervened)), f"{rec.solve_time * 1e6:.1f}", hold]
+        # The estimate the filter saw (for the Kalman-vs-truth figures).
+        vals += [repr(float(v)) for v in (*state.pos, *state.vel, *rotmat_to_euler(state.R), *state.omega)]
         for kind in KIND_CODES:
             b = by_kind.get(kind)
             vals += [repr(float(b.h)), repr(float(b.margin)), str(int(b.relaxed))] if b else ["", "", ""]
