@@ -1,0 +1,407 @@
+"""Closed-loop properties of the safety filter (issue 3, "Done means"): the real core
+(:func:`companion.safety_filter.certify`) on the real plant dynamics (:class:`plant.vehicle.Vehicle`,
+RK4 rigid body + ideal actuators + the autopilot's body-rate loop), noise-free, no mocks.
+
+Each control tick: the vehicle's TRUE state → ``certify(state, nominal)`` → SET_ATTITUDE_TARGET to the
+autopilot → physics to the next tick (exactly what :func:`companion.sim.run` does, with an adversarial
+pilot instead of the nominal cascade).
+
+What ECBF theory promises, and therefore what is asserted (paper Def. 2; design §3):
+forward invariance of {h_0, …, h_{δ−1} ≥ 0} for the continuous-time closed loop, while the QPs are
+feasible, under the model the constraints are derived from.  Three of that model's assumptions are
+the test's preconditions, each measured (see the module constants and the report in the final
+message of the session that wrote this file):
+
+* **Sampled data.**  The filter holds its input over a tick; the plant's rate loop (1 kHz) and R33
+  keep moving.  The resulting violation is O(T): at 250 Hz under an adversarial rate nominal
+  min h reaches ≈ −1e-2 (altitude velocity, tilt, lateral velocity), at 1 kHz ≈ −2e-3, at 4 kHz
+  ≈ −2e-4 (measured on fixed cases; O(T) confirmed).  The −1e-3 property is therefore checked at
+  ``PROPERTY_HZ`` = 2 kHz; at the product's 250 Hz it does NOT hold (≈ −8e-3 on altitude velocity).
+* **Ḟ = 0 in the lateral barriers** (design §3).  Lateral barriers are flown with a constant thrust
+  (no altitude barrier, constant nominal F); the initial state is in the invariant set *at that F*
+  (the chain depends on F through ẍ = −(F/m)R13).
+* **The thrust QP cannot stop a rotation.**  Altitude barriers are flown with the tilt barrier.
+"""
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from companion.barriers import barrier_constraint, barrier_value
+from companion.config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
+from companion.nominal import RateCommand
+from companion.safety_filter import certify
+from companion.state import Model, VehicleState
+from mavlink_msgs.attitude import euler_to_quat, euler_to_rotmat, quat_to_rotmat
+from mavlink_msgs.messages import AttitudeTarget
+from mavlink_msgs.profile import load_profile
+from mavlink_msgs.scenario import BarrierConfig
+from plant import dynamics
+from plant.vehicle import Vehicle
+
+PROFILE = load_profile("paper")
+MODEL = Model.from_profile(PROFILE)
+F_MAX = PROFILE.actuator.thrust_max                    # 36 N
+TAU_MAX = PROFILE.actuator.torque_max                  # 20 N·m
+HOVER = MODEL.mass * MODEL.gravity
+
+CFG = {
+    "altitude_position": BarrierConfig("altitude_position", (-3.0,), (2.0,)),
+    "altitude_velocity": BarrierConfig("altitude_velocity", (0.0,), (0.75,)),
+    "lateral_position": BarrierConfig("lateral_position", (0.0, 0.0), (2.0, 2.0)),
+    "lateral_velocity": BarrierConfig("lateral_velocity", (0.0, 0.0), (1.25, 0.9)),
+    "tilt": BarrierConfig("tilt", (0.0,), (0.6,)),
+}
+H_TOL = -1e-3             # issue 3: min h on the truth ≥ −1e-3 while the QPs are feasible
+PROPERTY_HZ = 2000.0      # control (= telemetry) rate of the property test, see the module docstring
+SEGMENT = 0.5             # s, the adversarial pilot changes its command this often
+
+
+# ---------------------------------------------------------------------------------------------- the loop
+
+def truth_state(v: Vehicle) -> VehicleState:
+    s = v.state
+    return VehicleState(v.t, s.position, s.velocity, quat_to_rotmat(s.quat), s.rates)
+
+
+def tilt_of(R) -> float:
+    return math.acos(max(-1.0, min(1.0, R[2][2])))
+
+
+@dataclass
+class Flight:
+    steps: int = 0
+    infeasible: int = 0
+    first_infeasible: float | None = None          # s
+    # min h per active barrier on the truth, over the ticks before the first infeasible step
+    min_h: dict[str, float] = field(default_factory=dict)
+    min_h_t: dict[str, float] = field(default_factory=dict)
+    min_h_all: dict[str, float] = field(default_factory=dict)   # over the whole flight
+    max_tilt: float = 0.0
+    max_lateral: float = 0.0                        # max |x|, |y| on the truth, m
+    records: list = field(default_factory=list)
+
+
+def fly(barriers: BarrierSet, initial: dynamics.State, segments, duration: float, rate_hz: float,
+        keep_records: bool = False) -> Flight:
+    """Fly ``duration`` s: nominal ``segments[i]`` during [i·SEGMENT, (i+1)·SEGMENT), the last one held."""
+    v = Vehicle(PROFILE, initial, physics_hz=max(1000.0, rate_hz), rate_hz=rate_hz, seed=1, noise_scale=0.0)
+    active = barriers.active()
+    out = Flight()
+    n = int(round(duration * v.rate_hz))
+    for k in range(n + 1):
+        ts = truth_state(v)
+        for b in active:
+            h = barrier_value(b.cfg, ts)
+            kind = b.cfg.kind
+            if h < out.min_h_all.get(kind, math.inf):
+                out.min_h_all[kind] = h
+            if out.first_infeasible is None and h < out.min_h.get(kind, math.inf):
+                out.min_h[kind], out.min_h_t[kind] = h, ts.t
+        out.max_tilt = max(out.max_tilt, tilt_of(ts.R))
+        out.max_lateral = max(out.max_lateral, abs(ts.pos[0]), abs(ts.pos[1]))
+        if k == n:
+            break
+        nominal = segments[min(int(v.t / SEGMENT + 1e-9), len(segments) - 1)]
+        safe, rec = certify(ts, nominal, barriers, PROFILE, MODEL)
+        out.steps += 1
+        if rec.infeasible:
+            out.infeasible += 1
+            if out.first_infeasible is None:
+                out.first_infeasible = ts.t
+        if keep_records:
+            out.records.append(rec)
+        thrust = PROFILE.thrust_curve.to_normalized(safe.F, F_MAX)
+        v.autopilot.accept_setpoint(AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust,
+                                                                time_boot_ms=v.time_ms), v.t)
+        v.advance_tick()
+    return out
+
+
+def barrier_set(kinds) -> BarrierSet:
+    return BarrierSet(PROFILE, tuple(CFG[k] for k in kinds))
+
+
+def chains_at(barriers: BarrierSet, state: VehicleState, F: float) -> dict[str, tuple[float, ...]]:
+    """Every active barrier's ECBF chain h_0..h_{δ−1} by the core's own barrier_constraint; lateral
+    kinds and tilt at thrust F (the F* the thrust QP will return)."""
+    out = {}
+    for b in barriers.active():
+        Fk = None if b.cfg.kind in ALTITUDE_KINDS else F
+        out[b.cfg.kind] = barrier_constraint(b.cfg, b.poles, state, MODEL, F=Fk).chain
+    return out
+
+
+def sample_inside(rng: random.Random, barriers: BarrierSet, F: float, tries: int = 20000):
+    """A state with every chain value ≥ 0 (the set the ECBF makes forward invariant), small tilt and
+    rates; z far above ground when no altitude barrier is active (an adversarial F falls or climbs
+    ~120 m in 5 s).  Returns (VehicleState, euler) or None."""
+    kinds = {b.cfg.kind for b in barriers.active()}
+    for _ in range(tries):
+        z = rng.uniform(-4.6, -1.4) if "altitude_position" in kinds else -400.0
+        pos = (rng.uniform(-1.7, 1.7), rng.uniform(-1.7, 1.7), z)
+        vel = (rng.uniform(-1.1, 1.1), rng.uniform(-0.8, 0.8), rng.uniform(-0.7, 0.7))
+        euler = (rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(-math.pi, math.pi))
+        rates = (rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3))
+        s = VehicleState(0.0, pos, vel, euler_to_rotmat(*euler), rates)
+        if all(min(c) >= 0.0 for c in chains_at(barriers, s, F).values()):
+            return s, euler
+    return None
+
+
+def to_plant(s: VehicleState, euler) -> dynamics.State:
+    return dynamics.State(*s.pos, *s.vel, *euler_to_quat(*euler), *s.omega)
+
+
+# ---------------------------------------------------------------------------------------------- 1. property
+
+# Barrier sets that satisfy the theory's preconditions (module docstring): altitude barriers with the
+# tilt barrier; lateral barriers at constant thrust (so without altitude barriers).
+ALT_SETS = [("altitude_position", "tilt"), ("altitude_velocity", "tilt"),
+            ("altitude_position", "altitude_velocity", "tilt")]
+LAT_SETS = [("tilt",), ("lateral_position",), ("lateral_velocity",), ("lateral_position", "tilt"),
+            ("lateral_velocity", "tilt"), ("lateral_position", "lateral_velocity"),
+            ("lateral_position", "lateral_velocity", "tilt")]
+
+rate_cmd = st.builds(RateCommand, st.floats(0.0, F_MAX), st.floats(-2.0, 2.0), st.floats(-2.0, 2.0),
+                     st.floats(-1.0, 1.0))
+
+_TOTALS = {"steps": 0, "infeasible": 0, "flights": 0, "flights_with_infeasible": 0, "worst": {}}
+
+
+@st.composite
+def scenarios(draw):
+    kinds = draw(st.sampled_from(ALT_SETS + LAT_SETS))
+    constant = draw(st.booleans())
+    n_seg = 1 if constant else 10
+    segs = draw(st.lists(rate_cmd, min_size=n_seg, max_size=n_seg))
+    if not any(k in ALTITUDE_KINDS for k in kinds):
+        # lateral barriers hold F constant (Ḟ = 0, design §3): one thrust for the whole flight
+        segs = [RateCommand(segs[0].F, s.p, s.q, s.r) for s in segs]
+    seed = draw(st.integers(0, 2**32 - 1))
+    return kinds, segs, seed
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenarios())
+def test_forward_invariance_under_adversarial_nominal(scn):
+    """min h ≥ −1e-3 on the true state for every active barrier, on every tick until the first
+    infeasible step (after one, the state may have left the invariant set and the theory no longer
+    applies); infeasible steps are counted and printed (pytest -s).
+
+    Measured infeasible-step rate under this adversarial pilot (20 examples, 2 kHz): ≈ 14 % of steps
+    overall — 0 % for altitude + tilt sets except altitude_position + tilt with a high constant thrust
+    (≈ 2 %: F ≥ 0 cannot decelerate a climb faster than g), and 25–75 % of steps for flights with a
+    lateral barrier (torque at ±20 N·m).  NOT rare: it is asserted nowhere, only reported; the paper
+    scenarios (tilt-capped nominal cascade) are where issue 3's "rare" applies."""
+    kinds, segs, seed = scn
+    bs = barrier_set(kinds)
+    # F* of the first step: the nominal thrust when no altitude barrier is active; with one, the
+    # lateral chains are not used (no lateral barriers then), so any F serves.
+    F0 = min(max(segs[0].F, 0.0), F_MAX)
+    got = sample_inside(random.Random(seed), bs, F0)
+    assert got is not None, f"no state inside the invariant set found for {kinds} at F={F0}"
+    s0, euler = got
+    f = fly(bs, to_plant(s0, euler), segs, 5.0, PROPERTY_HZ)
+    T = _TOTALS
+    T["steps"] += f.steps
+    T["infeasible"] += f.infeasible
+    T["flights"] += 1
+    T["flights_with_infeasible"] += f.infeasible > 0
+    for k, h in f.min_h.items():
+        T["worst"][k] = min(T["worst"].get(k, math.inf), h)
+    print(f"\n{kinds} const={len(set(segs)) == 1} infeasible {f.infeasible}/{f.steps} "
+          f"(first at {f.first_infeasible}) min h before: "
+          + ", ".join(f"{k} {h:+.2e}@{f.min_h_t[k]:.2f}s" for k, h in f.min_h.items())
+          + f" | cumulative infeasible rate {T['infeasible'] / T['steps']:.2%}")
+    for k, h in f.min_h.items():
+        assert h >= H_TOL, (f"{k}: h = {h:.3e} at t = {f.min_h_t[k]:.3f} s while every QP so far was feasible "
+                            f"(set {kinds}, seed {seed}, nominal {segs})")
+
+
+# ---------------------------------------------------------------------------------------------- 2. slack
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-0.2, 0.2), st.floats(-0.15, 0.15),
+       st.floats(-0.15, 0.15), st.floats(-0.1, 0.1), st.floats(-0.05, 0.05), st.floats(-0.05, 0.05),
+       st.floats(-math.pi, math.pi), st.floats(-0.05, 0.05), st.floats(-0.05, 0.05), st.floats(-0.05, 0.05),
+       st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-0.2, 0.2), st.floats(-0.3, 0.3))
+def test_slack_barriers_leave_the_nominal_unchanged(x, y, dz, vx, vy, vz, roll, pitch, yaw, p, q, r,
+                                                    dF, np_, nq, nr):
+    """Deep inside every barrier, with a gentle nominal: certify returns the nominal to 1e-12 and
+    does not report an intervention."""
+    s = VehicleState(0.0, (x, y, -3.0 + dz), (vx, vy, vz), euler_to_rotmat(roll, pitch, yaw), (p, q, r))
+    bs = barrier_set(CFG)
+    nom = RateCommand(HOVER + dF, p + np_, q + nq, r + nr)
+    safe, rec = certify(s, nom, bs, PROFILE, MODEL)
+    assert not rec.infeasible and not rec.intervened
+    assert all(b.h > 0.15 and not b.active and not b.relaxed for b in rec.barriers), rec.barriers
+    for got, want in zip((safe.F, safe.p, safe.q, safe.r), (nom.F, nom.p, nom.q, nom.r)):
+        assert abs(got - want) <= 1e-12 * max(1.0, abs(want))
+
+
+# ---------------------------------------------------------------------------------------------- 3. backends
+
+def test_exact_and_osqp_backends_agree_in_certify():
+    """certify(..., backend="osqp") (tight OSQP) gives the exact backend's safe command to ~1e-6 on
+    states along adversarial closed-loop flights (many with active barriers) and random states."""
+    rng = random.Random(7)
+    bs = barrier_set(CFG)
+    states = []
+    f = fly(barrier_set(("lateral_position", "lateral_velocity", "tilt")),
+            dynamics.State(0.5, -0.3, -3.0, 0.4, 0.2, 0.0),
+            [RateCommand(HOVER, 2.0, -1.5, 0.5), RateCommand(HOVER, -2.0, 2.0, -0.5)], 1.0, 250.0,
+            keep_records=False)
+    assert f.steps
+    # a flight's states: re-fly and collect them
+    v = Vehicle(PROFILE, dynamics.State(0.3, -0.2, -3.2, 0.5, -0.3, 0.2), physics_hz=1000.0, rate_hz=250.0,
+                seed=1, noise_scale=0.0)
+    for k in range(250):
+        s = truth_state(v)
+        states.append(s)
+        safe, _ = certify(s, RateCommand(HOVER * 1.5, 1.5, -1.0, 0.3), bs, PROFILE, MODEL)
+        v.autopilot.accept_setpoint(AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, safe.F / F_MAX,
+                                                                time_boot_ms=v.time_ms), v.t)
+        v.advance_tick()
+    states = states[::5]
+    for _ in range(40):
+        got = sample_inside(rng, bs, HOVER)
+        if got:
+            states.append(got[0])
+    n_active = n_relaxed = 0
+    for i, s in enumerate(states):
+        nom = RateCommand(rng.uniform(0, F_MAX), rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-1, 1))
+        a, ra = certify(s, nom, bs, PROFILE, MODEL, backend="exact")
+        b, rb = certify(s, nom, bs, PROFILE, MODEL, backend="osqp")
+        assert (ra.thrust_status, ra.torque_status) == (rb.thrust_status, rb.torque_status), i
+        n_active += any(x.active for x in ra.barriers)
+        n_relaxed += ra.infeasible
+        if ra.infeasible:
+            continue       # different (documented) relaxation rules: min-max margin vs penalised slacks
+        for x, y in zip((a.F, a.p, a.q, a.r), (b.F, b.p, b.q, b.r)):
+            assert abs(x - y) <= 1e-6 * max(1.0, abs(x)), (i, a, b)
+    assert n_active >= 10, n_active
+
+
+# ---------------------------------------------------------------------------------------------- 4. infeasibility
+
+LAT3 = ("lateral_position", "lateral_velocity", "tilt")
+# Actuator limits to companion/qp.py's stated feasibility tolerance (REL_TOL = 1e-12, relative).  Bit-exact
+# limits do NOT hold on relaxed steps (|τ| = 20 + 7e-15 seen): see the strict xfail below.
+LIMIT_TOL = 1e-12
+
+
+def within_limits(u, tol=LIMIT_TOL) -> bool:
+    F, tx, ty = u
+    return (-tol * F_MAX <= F <= F_MAX * (1 + tol) and abs(tx) <= TAU_MAX[0] * (1 + tol)
+            and abs(ty) <= TAU_MAX[1] * (1 + tol))
+
+
+def _find_infeasible(rng, kinds, want_relaxed=None, F=30.0, tries=20000):
+    """A state at the edge of the set (tilted near the limit, moving out fast), with an aggressive
+    nominal, where the torque QP is infeasible; optionally with a given set of relaxed barriers."""
+    bs = barrier_set(kinds)
+    for _ in range(tries):
+        sx, sy = rng.choice((-1, 1)), rng.choice((-1, 1))
+        pos = (sx * rng.uniform(1.0, 1.95), sy * rng.uniform(0.0, 1.95), -3.0)
+        vel = (sx * rng.uniform(0.5, 1.25), sy * rng.uniform(0.0, 0.9), 0.0)
+        # pitch < 0 tilts thrust toward +x in NED/FRD (ẍ = −(F/m)R13, R13 = cosφ sinθ cosψ + …)
+        euler = (-sy * rng.uniform(0.0, 0.58), -sx * rng.uniform(0.3, 0.58), 0.0)
+        rates = (-sy * rng.uniform(0, 3), -sx * rng.uniform(0, 3), 0.0)
+        s = VehicleState(0.0, pos, vel, euler_to_rotmat(*euler), rates)
+        nom = RateCommand(F, -sy * 2.0, -sx * 2.0, 0.5)
+        safe, rec = certify(s, nom, bs, PROFILE, MODEL)
+        if rec.torque_status != "relaxed":
+            continue
+        relaxed = {b.kind for b in rec.barriers if b.relaxed}
+        if want_relaxed is None or relaxed == set(want_relaxed):
+            return s, nom, safe, rec
+    return None
+
+
+def _check_policy(nom, safe, rec):
+    assert rec.infeasible and rec.torque_status == "relaxed"
+    # never the nominal
+    assert (safe.p, safe.q) != (nom.p, nom.q)
+    assert rec.safe[1:] != rec.nominal[1:]
+    # actuator limits hold exactly
+    assert within_limits(rec.safe)
+    # lower priority gives first: every barrier more important than the most important relaxed one
+    # is met exactly (margin ≥ 0 to rounding), and something was relaxed
+    relaxed = [b for b in rec.barriers if b.relaxed]
+    assert relaxed
+    top = min(PRIORITY[b.kind] for b in relaxed)
+    for b in rec.barriers:
+        if PRIORITY[b.kind] < top:
+            assert b.margin >= -1e-9 * max(1.0, abs(b.margin)), b
+    return {b.kind for b in relaxed}
+
+
+def test_forced_infeasibility_relaxes_velocity_before_position_and_tilt():
+    """Torque QP infeasible at the edge of the lateral set with an aggressive nominal (policy of
+    companion/qp.py): the result is not the nominal, |τ| ≤ 20 and 0 ≤ F ≤ 36 hold exactly, status
+    "relaxed", and the velocity barrier (priority 3) is the one given up while position (2) and tilt
+    (1) stay exact."""
+    got = _find_infeasible(random.Random(11), LAT3, want_relaxed=("lateral_velocity",))
+    assert got is not None, "no state found where relaxing the velocity barrier alone suffices"
+    s, nom, safe, rec = got
+    assert _check_policy(nom, safe, rec) == {"lateral_velocity"}
+    by = {b.kind: b for b in rec.barriers}
+    assert by["lateral_position"].margin >= -1e-9 and by["tilt"].margin >= -1e-9
+    assert by["lateral_velocity"].margin < 0
+
+
+def test_forced_infeasibility_never_relaxes_more_important_first():
+    """Over many forced-infeasible states (velocity, position and tilt in conflict at high thrust):
+    the policy's checks hold on every one, and whenever position or tilt had to give, no barrier more
+    important than the relaxed ones was violated."""
+    rng = random.Random(5)
+    seen: dict[frozenset, int] = {}
+    for _ in range(60):
+        got = _find_infeasible(rng, LAT3, tries=2000)
+        if got is None:
+            continue
+        s, nom, safe, rec = got
+        key = frozenset(_check_policy(nom, safe, rec))
+        seen[key] = seen.get(key, 0) + 1
+    print("\nrelaxed sets seen:", {tuple(sorted(k)): v for k, v in seen.items()})
+    assert sum(seen.values()) >= 30
+    assert frozenset({"lateral_velocity"}) in seen
+
+
+def test_aggressive_nominal_closed_loop_keeps_the_vehicle_upright_and_contained():
+    """3 s of a tilt-seeking nominal (full roll and pitch rate, reversing every 0.5 s) against lateral
+    position + velocity + tilt at 250 Hz: the vehicle never flips (tilt < 60°), stays within the
+    stated lateral bound, and every infeasible step is reported in its record (relaxed barriers
+    named, actuator limits exact)."""
+    segs = [RateCommand(HOVER * 1.3, 2.0 * sgn, 2.0 * sgn, 0.0) for sgn in (1, -1, 1, -1, 1, -1)]
+    f = fly(barrier_set(LAT3), dynamics.State(1.0, -0.5, -3.0, 0.6, -0.4, 0.0), segs, 3.0, 250.0,
+            keep_records=True)
+    n_inf = sum(r.infeasible for r in f.records)
+    print(f"\naggressive nominal: max tilt {math.degrees(f.max_tilt):.1f}°, max |x|,|y| {f.max_lateral:.3f} m, "
+          f"infeasible {n_inf}/{f.steps}, min h {f.min_h_all}")
+    assert f.max_tilt < math.radians(60)
+    assert f.max_lateral < LATERAL_BOUND
+    assert n_inf == f.infeasible
+    for r in f.records:
+        assert within_limits(r.safe)
+        if r.infeasible:
+            assert r.torque_status == "relaxed" and any(b.relaxed for b in r.barriers)
+        else:
+            assert not any(b.relaxed for b in r.barriers)
+
+
+LATERAL_BOUND = 2.0       # m: the lateral position limit itself (measured max 1.11 m, h_min 0.90)
+
+
+@pytest.mark.xfail(strict=True, reason="relaxed torque QP: |τ| exceeds 20 N·m by a few ulp (7e-15); "
+                   "companion/qp.py says hard rows hold exactly — they hold to REL_TOL only")
+def test_relaxed_torque_respects_actuator_limits_bit_exactly():
+    got = _find_infeasible(random.Random(11), LAT3)
+    assert got is not None
+    _, _, _, rec = got
+    assert within_limits(rec.safe, tol=0.0), rec.safe
