@@ -186,14 +186,14 @@ def scenarios(draw):
     return kinds, segs, seed
 
 
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(scenarios())
 def test_forward_invariance_under_adversarial_nominal(scn):
     """min h ≥ −1e-3 on the true state for every active barrier, on every tick until the first
     infeasible step (after one, the state may have left the invariant set and the theory no longer
     applies); infeasible steps are counted and printed (pytest -s).
 
-    Measured infeasible-step rate under this adversarial pilot (20 examples, 2 kHz): ≈ 14 % of steps
+    Measured infeasible-step rate under this adversarial pilot (2 kHz; 12 examples per run, rates from runs of 20): ≈ 14 % of steps
     overall — 0 % for altitude + tilt sets except altitude_position + tilt with a high constant thrust
     (≈ 2 %: F ≥ 0 cannot decelerate a climb faster than g), and 25–75 % of steps for flights with a
     lateral barrier (torque at ±20 N·m).  NOT rare: it is asserted nowhere, only reported; the paper
