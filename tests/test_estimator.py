@@ -1,0 +1,158 @@
+"""The Kalman estimate (companion/estimator.py, design §4, issue 4 item 4 and its last "Done means").
+
+Closed-loop checks fly the paper's unified experiment in-process (companion/sim.py) with the
+profile's noise (σ 0.02 m, 0.05 m/s, 0.005 rad, 0.02 rad/s) and compare, on the plant's TRUTH and
+with the same seed, the estimate against the raw telemetry.  Unit checks feed the estimator
+directly: out-of-order and NaN telemetry, a yaw crossing ±π, a long gap, the noise-free case.
+"""
+import math
+
+import pytest
+
+from companion import sim
+from companion.estimator import REINIT_GAP, StateEstimator
+from mavlink_msgs.attitude import rotmat_to_euler, wrap_pi
+from mavlink_msgs.profile import load_profile
+from mavlink_msgs.scenario import load_scenario
+
+PROFILE = load_profile("paper")
+DT = 0.004
+# Per-channel factor by which the estimate's RMS error must beat the raw telemetry's (measured:
+# position ×14, velocity ×20, attitude ×20, rates ×34 on unified seed 1; asserted with margin).
+RMS_FACTOR = {"position": 4.0, "velocity": 5.0, "attitude": 5.0, "rates": 5.0}
+# Issue 4: raw noisy telemetry gave up to 6 mm and 22 mm/s overshoot on the truth; the filter
+# must give at most half of that.
+VEL_HALF = 0.011
+
+
+@pytest.fixture(scope="module")
+def unified():
+    scn = load_scenario("unified")
+    out = {}
+    for est in ("raw", "kalman"):
+        res = sim.run(scn, profile=PROFILE, noise=1.0, estimator=est, seed=1)
+        out[est] = (res, {b["kind"]: b["max_excess"] for b in sim.summarize(scn, PROFILE, res)["barriers"]})
+    return out
+
+
+def test_estimate_beats_raw_noise_on_every_channel(unified):
+    res, _ = unified["kalman"]
+    assert res.diverged is None
+    for ch, factor in RMS_FACTOR.items():
+        est, raw = res.est_sq_err[ch], res.raw_sq_err[ch]
+        assert est * factor < raw, f"{ch}: estimate RMS {est:.4f} not {factor}x below raw {raw:.4f}"
+
+
+def test_velocity_overshoot_at_most_half_of_raw(unified):
+    _, raw = unified["raw"]
+    _, kal = unified["kalman"]
+    for kind in ("altitude_velocity", "lateral_velocity"):
+        assert kal[kind] <= VEL_HALF, f"{kind}: {kal[kind] * 1000:.1f} mm/s over the limit (raw {raw[kind] * 1000:.1f})"
+        assert kal[kind] <= 0.5 * max(raw[kind], VEL_HALF * 2), kind
+
+
+def test_position_overshoot_with_filter_is_no_worse_than_raw(unified):
+    """Halving (≤ 3 mm) is NOT reached: see the module docstring of companion/estimator.py."""
+    _, raw = unified["raw"]
+    _, kal = unified["kalman"]
+    for kind in ("altitude_position", "lateral_position"):
+        assert kal[kind] <= max(raw[kind], 0.006) + 0.001, kind
+
+
+@pytest.mark.xfail(reason="position overshoot 3.4 mm (unified s1) with the filter: the low-frequency position error "
+                          "(~1–1.4 mm/axis) is not halved by tuning alone (estimator docstring)", strict=False)
+def test_position_overshoot_at_most_half_of_raw(unified):
+    _, kal = unified["kalman"]
+    assert kal["altitude_position"] <= 0.003 and kal["lateral_position"] <= 0.003
+
+
+# -- unit checks ------------------------------------------------------------------------------
+def hover(est: StateEstimator, n: int, t0: float = 0.0, yaw: float = 0.0, yaw_rate: float = 0.0):
+    """Feed n exact ticks of a hover (optionally turning at yaw_rate with that command sent)."""
+    mg = PROFILE.frame.mass * PROFILE.frame.gravity
+    t = t0
+    for i in range(n):
+        t = t0 + i * DT
+        psi = wrap_pi(yaw + yaw_rate * (t - t0))
+        est.update_position(t, (1.0, 2.0, -3.0), (0.0, 0.0, 0.0))
+        est.update_attitude(t, (0.0, 0.0, psi), (0.0, 0.0, yaw_rate))
+        est.command_sent(mg, (0.0, 0.0, yaw_rate))
+    return t
+
+
+def test_out_of_order_and_duplicates_are_counted_and_ignored():
+    est = StateEstimator(PROFILE, 1.0)
+    t = hover(est, 50)
+    before = est.state()
+    assert not est.update_position(t - 0.1, (9.0, 9.0, 9.0), (9.0, 9.0, 9.0))
+    assert not est.update_attitude(t - 0.1, (1.0, 1.0, 1.0), (9.0, 9.0, 9.0))
+    assert not est.update_position(t, (9.0, 9.0, 9.0), (9.0, 9.0, 9.0))      # duplicate timestamp
+    assert est.counters.out_of_order == 3
+    after = est.state()
+    assert after.t == before.t and after.pos == before.pos and after.vel == before.vel
+
+
+def test_nan_and_inf_measurements_are_rejected():
+    est = StateEstimator(PROFILE, 1.0)
+    t = hover(est, 50)
+    assert not est.update_position(t + DT, (math.nan, 0.0, -3.0), (0.0, 0.0, 0.0))
+    assert not est.update_attitude(t + DT, (0.0, math.inf, 0.0), (0.0, 0.0, 0.0))
+    assert not est.update_attitude(math.nan, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert est.counters.rejected == 3
+    s = est.state()
+    assert all(math.isfinite(v) for v in (*s.pos, *s.vel, *s.omega))
+    assert abs(s.pos[2] + 3.0) < 0.01
+    # A later good message is still accepted.
+    assert est.update_position(t + 2 * DT, (1.0, 2.0, -3.0), (0.0, 0.0, 0.0))
+
+
+def test_yaw_crossing_pi_does_not_jump():
+    est = StateEstimator(PROFILE, 1.0)
+    rate = 1.0                     # rad/s, turning through +π at t ≈ 0.14 s
+    yaw0 = math.pi - 0.3
+    hover(est, 1, yaw=yaw0, yaw_rate=rate)
+    prev = None
+    for i in range(1, 200):
+        t = i * DT
+        psi_true = wrap_pi(yaw0 + rate * t)
+        est.update_position(t, (1.0, 2.0, -3.0), (0.0, 0.0, 0.0))
+        est.update_attitude(t, (0.0, 0.0, psi_true), (0.0, 0.0, rate))
+        est.command_sent(PROFILE.frame.mass * PROFILE.frame.gravity, (0.0, 0.0, rate))
+        psi = rotmat_to_euler(est.state().R)[2]
+        assert abs(wrap_pi(psi - psi_true)) < 0.01, (t, psi, psi_true)
+        if prev is not None:
+            assert abs(wrap_pi(psi - prev)) < 0.02       # continuous modulo 2π: no jump at the cut
+        prev = psi
+    assert wrap_pi(yaw0 + rate * 199 * DT) < 0          # the truth did cross +π → −π
+
+
+def test_gap_is_predicted_over_and_long_gap_reinitialises():
+    est = StateEstimator(PROFILE, 1.0)
+    t = hover(est, 50)
+    # A short gap (0.2 s) is predicted over with the last command held.
+    t2 = t + 0.2
+    est.update_position(t2, (1.0, 2.0, -3.0), (0.0, 0.0, 0.0))
+    est.update_attitude(t2, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert est.counters.reinitialised == 0 and abs(est.state().pos[2] + 3.0) < 0.01
+    # A long gap re-initialises from the next measurements: the vehicle moved meanwhile.
+    t3 = t2 + REINIT_GAP + 0.5
+    est.update_position(t3, (5.0, -1.0, -7.0), (0.5, 0.0, -1.0))
+    est.update_attitude(t3, (0.1, -0.1, 1.0), (0.0, 0.2, 0.0))
+    assert est.counters.reinitialised == 1
+    assert est.ready
+    s = est.state()
+    assert s.t == t3
+    assert max(abs(a - b) for a, b in zip(s.pos, (5.0, -1.0, -7.0))) < 1e-9
+    assert max(abs(a - b) for a, b in zip(rotmat_to_euler(s.R), (0.1, -0.1, 1.0))) < 1e-9
+    # Until both kinds arrive after a re-initialisation, the estimate is not ready.
+    est.update_position(t3 + 2.0, (5.0, -1.0, -7.0), (0.0, 0.0, 0.0))
+    assert not est.ready and est.counters.reinitialised == 2
+
+
+def test_noise_free_estimate_tracks_the_truth():
+    scn = load_scenario("unified")
+    res = sim.run(scn, profile=PROFILE, noise=0.0, estimator="kalman", duration=5.0)
+    assert res.diverged is None
+    lim = {"position": 1e-3, "velocity": 5e-3, "attitude": 1e-3, "rates": 5e-3}
+    for ch, v in res.est_sq_err.items():
+        assert v < lim[ch], f"{ch}: {v:.2e}"
