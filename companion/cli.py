@@ -77,6 +77,7 @@ def cmd_run(args) -> int:
     profile = load_profile(profile_name)
     core = process.make_core(profile, cfg, barrier_cfgs, noise_scale=args.noise_scale)
     gcs = args.gcs if args.gcs is not None else [process.DEFAULT_GCS]
+    gcs = [g for g in gcs if g != "none"]
     print(process.banner(core, args.vehicle, args.commander, gcs), flush=True)
     proc = process.CompanionProcess(core, args.vehicle, args.commander, gcs,
                                     log=(lambda *a, **k: None) if args.quiet else print, tlog=args.tlog,
@@ -132,6 +133,26 @@ def cmd_fly(args) -> int:
         return pilot.fly(p, link, quiet=args.quiet)
 
 
+def cmd_demo(args) -> int:
+    from . import demo   # the composition: runs plant, companion and pilot as processes
+
+    try:
+        demo.demo(_scenarios(args.scenario or ["all"]), Path(args.out), noise=not args.no_noise,
+                  realtime=args.realtime, quiet=args.quiet)
+    except demo.DemoError as e:
+        print(f"safety-companion demo: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_report(args) -> int:
+    from . import report
+
+    for s in report.report_all(Path(args.path)):
+        print(report.format_run(s) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="safety-companion", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -174,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="vehicle link (default udpout:127.0.0.1:14560, the bundled plant's)")
     r.add_argument("--commander", default="udpout:127.0.0.1:14540",
                    help="commander link (default udpout:127.0.0.1:14540: MAVSDK listens there, as for PX4 SITL)")
-    r.add_argument("--gcs", action="append", help="GCS link, repeatable (default udpout:127.0.0.1:14550)")
+    r.add_argument("--gcs", action="append", help="GCS link, repeatable (default udpout:127.0.0.1:14550; 'none': no GCS)")
     r.add_argument("--config", help="companion config TOML ([companion] timeouts/allow, [[barrier]] tables)")
     r.add_argument("--scenario", help="take the barriers (and profile) from a scenario")
     r.add_argument("--profile", help="vehicle profile name or TOML (default: the scenario's, else paper)")
@@ -184,6 +205,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--records", help="write one CSV row per safe command (barrier h, margins, intervention, solve time)")
     r.add_argument("--quiet", action="store_true", help="no periodic counters on stderr")
     r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("demo", help="fly the paper's experiments through plant, companion and pilot over UDP")
+    d.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    d.add_argument("--scenario", action="append", help="experiment(s) to fly (default: all four of the paper)")
+    d.add_argument("--no-noise", action="store_true", help="noise-free telemetry")
+    d.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
+    d.add_argument("--quiet", action="store_true", help="no progress")
+    d.set_defaults(func=cmd_demo)
+
+    rp = sub.add_parser("report", help="redraw the figures and summary of a saved run (or a directory of runs)")
+    rp.add_argument("path")
+    rp.set_defaults(func=cmd_report)
     return p
 
 

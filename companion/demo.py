@@ -1,0 +1,187 @@
+"""``safety-companion demo``: the paper's experiments flown through the whole product.
+
+For each experiment three real processes talk MAVLink over loopback UDP, exactly as a user would
+run them (only the ports are chosen free):
+
+    quad-plant --scenario S --lockstep --connect udpin:127.0.0.1:V --truth-log truth.csv
+    safety-companion run --vehicle udpout:127.0.0.1:V --commander udpout:127.0.0.1:C --scenario S
+                         --lockstep-wait W --tlog flight.tlog --records records.csv
+    safety-companion fly --connect udpin:127.0.0.1:C --scenario S
+
+The pilot flies the nominal cascade at the reference, the companion makes every command safe,
+the plant records its truth.  When the pilot is done, the others are stopped (SIGTERM), and
+:mod:`companion.report` draws the figures and writes the summary.  Any child that dies early stops
+the run with its last words; Ctrl-C stops everything.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mavlink_msgs.scenario import load_scenario
+
+from . import report as report_mod
+
+LOCKSTEP_WAIT = 0.5          # s the companion waits for each tick's nominal (lockstep)
+T0_RE = re.compile(r"t=0 at vehicle ([0-9.]+) s")
+
+
+class DemoError(RuntimeError):
+    pass
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _last_t(truth: Path) -> float:
+    """Newest sim time in a truth log being written (for the progress line)."""
+    try:
+        with open(truth, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 600))
+            lines = f.read().split(b"\n")
+        for line in reversed(lines[:-1]):
+            if line and not line.startswith(b"t,"):
+                return float(line.split(b",", 1)[0])
+    except (OSError, ValueError):
+        pass
+    return 0.0
+
+
+class Children:
+    """The three processes of one experiment; always stopped, whatever happens."""
+
+    def __init__(self, logdir: Path):
+        self.logdir = logdir
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, argv: list[str], stdout=None) -> subprocess.Popen:
+        err = open(self.logdir / f"{name}.log", "w")
+        p = subprocess.Popen(argv, stdout=stdout or err, stderr=err, stdin=subprocess.DEVNULL)
+        self.procs[name] = p
+        return p
+
+    def crashed(self) -> str | None:
+        for name, p in self.procs.items():
+            if name != "fly" and p.poll() is not None:
+                return name
+        return None
+
+    def last_words(self, name: str, n: int = 8) -> str:
+        try:
+            lines = (self.logdir / f"{name}.log").read_text().strip().splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + line for line in lines[-n:])
+
+    def stop(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 5.0
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool = False,
+                   progress=None) -> Path:
+    """Fly one experiment through plant + companion + pilot; the run directory."""
+    scn = load_scenario(name)
+    run = out / scn.name
+    run.mkdir(parents=True, exist_ok=True)
+    for stale in ("truth.csv", "flight.tlog", "records.csv"):
+        (run / stale).unlink(missing_ok=True)
+    src = Path(scn.path) if Path(scn.path).is_file() else None
+    text = src.read_text() if src else _builtin_text(scn.name)
+    (run / "scenario.toml").write_text(text)
+    py = sys.executable
+    pv, pc = free_port(), free_port()
+    scen = str(run / "scenario.toml")
+    plant = [py, "-m", "plant", "--scenario", scen, "--connect", f"udpin:127.0.0.1:{pv}",
+             "--truth-log", str(run / "truth.csv"), "--duration", f"{scn.duration + 30:g}"]
+    comp = [py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{pv}",
+            "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", "none", "--scenario", scen,
+            "--tlog", str(run / "flight.tlog"), "--records", str(run / "records.csv"), "--quiet"]
+    fly = [py, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}", "--scenario", scen, "--quiet"]
+    if not realtime:
+        plant.append("--lockstep")
+        comp += ["--lockstep-wait", str(LOCKSTEP_WAIT)]
+    if not noise:
+        plant += ["--noise", "none"]
+        comp += ["--noise-scale", "0"]
+    kids = Children(run)
+    try:
+        kids.start("plant", plant)
+        kids.start("companion", comp)
+        time.sleep(0.3)          # both sockets bound before the pilot's first packet
+        pilot = kids.start("fly", fly, stdout=subprocess.PIPE)
+        deadline = time.monotonic() + 60.0 + (scn.duration * 1.5 if realtime else scn.duration * 3)
+        while pilot.poll() is None:
+            who = kids.crashed()
+            if who:
+                raise DemoError(f"{scn.name}: {who} exited early (status {kids.procs[who].returncode}):\n"
+                                f"{kids.last_words(who)}")
+            if time.monotonic() > deadline:
+                raise DemoError(f"{scn.name}: no progress (sim time {_last_t(run / 'truth.csv'):.1f} s); "
+                                f"see {run}/*.log")
+            if progress:
+                progress(scn.name, _last_t(run / "truth.csv"), scn.duration)
+            time.sleep(0.25)
+        summary = pilot.stdout.read().decode(errors="replace")
+        if pilot.returncode != 0:
+            raise DemoError(f"{scn.name}: the pilot failed (status {pilot.returncode}):\n{kids.last_words('fly')}")
+    finally:
+        kids.stop()
+    m = T0_RE.search(summary)
+    (run / "run.json").write_text(json.dumps({
+        "scenario": scn.name, "reference_t0": float(m.group(1)) if m else 0.0, "lockstep": not realtime,
+        "noise": noise, "pilot": summary.strip(), "commands": {"plant": plant, "companion": comp, "fly": fly},
+    }, indent=2) + "\n")
+    return run
+
+
+def _builtin_text(name: str) -> str:
+    from importlib import resources
+    return resources.files("mavlink_msgs").joinpath("scenarios").joinpath(name + ".toml").read_text()
+
+
+def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = False, quiet: bool = False) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.monotonic()
+
+    def progress(name, t, total):
+        if not quiet:
+            print(f"\r  {name}: {min(t, total):5.1f} / {total:g} s simulated", end="", file=sys.stderr, flush=True)
+
+    summaries = []
+    for i, name in enumerate(names):
+        if not quiet:
+            print(f"[{i + 1}/{len(names)}] {name}: plant + companion + pilot over UDP "
+                  f"({'real time' if realtime else 'lockstep'}, {'noisy' if noise else 'noise-free'})",
+                  file=sys.stderr, flush=True)
+        run = fly_experiment(name, out, noise=noise, realtime=realtime, progress=progress)
+        if not quiet:
+            print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
+        summaries.append(report_mod.report(run))
+        print(report_mod.format_run(summaries[-1]) + f"\n  -> {run}/\n", flush=True)
+    (out / "summary.md").write_text("# quadsafe demo\n\n" + "\n\n".join(report_mod.format_run(s) for s in summaries)
+                                    + "\n")
+    if not quiet:
+        print(f"demo: {len(names)} experiment(s) in {time.monotonic() - t_start:.0f} s; "
+              f"figures and summary in {out}/", file=sys.stderr)
+    return summaries
