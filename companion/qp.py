@@ -382,8 +382,28 @@ def _relax(u0, exact, soft_classes, n, scale, hair):
     return sol, margins, relaxed
 
 
+def _clip_to_hard_bounds(u, cons) -> tuple[float, ...]:
+    """Hard rows that bound one coordinate (actuator boxes, 0 ≤ F ≤ F_max) hold bit-exactly:
+    the solvers meet them to round-off (~1e-15 relative), and an actuator limit is a promise."""
+    u = list(u)
+    for c in cons:
+        if c.priority != 0:
+            continue
+        nz = [i for i, a in enumerate(c.a) if a != 0.0]
+        if len(nz) != 1:
+            continue
+        i = nz[0]
+        bound = -c.b / c.a[i]
+        if c.a[i] > 0 and u[i] < bound:
+            u[i] = bound
+        elif c.a[i] < 0 and u[i] > bound:
+            u[i] = bound
+    return tuple(u)
+
+
 def _finish(res, u0, cons, dt) -> QPResult:
-    u = tuple(res["u"])
+    # (Not when the hard rows contradict each other: then no point meets them all.)
+    u = tuple(res["u"]) if res["status"] == "infeasible_inputs" else _clip_to_hard_bounds(res["u"], cons)
     slack, active = [], []
     for k, c in enumerate(cons):
         g = sum(a * x for a, x in zip(c.a, u)) + c.b

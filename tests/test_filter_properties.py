@@ -291,7 +291,7 @@ def test_exact_and_osqp_backends_agree_in_certify():
 
 LAT3 = ("lateral_position", "lateral_velocity", "tilt")
 # Actuator limits to companion/qp.py's stated feasibility tolerance (REL_TOL = 1e-12, relative).  Bit-exact
-# limits do NOT hold on relaxed steps (|τ| = 20 + 7e-15 seen): see the strict xfail below.
+# limits once missed by a few ulp on relaxed steps; see test_relaxed_torque_respects_actuator_limits_bit_exactly.
 LIMIT_TOL = 1e-12
 
 
@@ -398,9 +398,8 @@ def test_aggressive_nominal_closed_loop_keeps_the_vehicle_upright_and_contained(
 LATERAL_BOUND = 2.0       # m: the lateral position limit itself (measured max 1.11 m, h_min 0.90)
 
 
-@pytest.mark.xfail(strict=True, reason="relaxed torque QP: |τ| exceeds 20 N·m by a few ulp (7e-15); "
-                   "companion/qp.py says hard rows hold exactly — they hold to REL_TOL only")
 def test_relaxed_torque_respects_actuator_limits_bit_exactly():
+    """|τ| once came back as 20 + 7e-15 N·m on a relaxed step; qp now clips box rows exactly."""
     got = _find_infeasible(random.Random(11), LAT3)
     assert got is not None
     _, _, _, rec = got
