@@ -35,7 +35,7 @@ from mavlink_msgs.profile import Profile
 from .config import BarrierSet, KIND_CODES
 from .estimator import StateEstimator
 from .nominal import RateCommand, nominal_command
-from .safety_filter import FilterRecord, SafetyFilter, certify
+from .safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certify, estimation_margins
 from .state import Model, VehicleState
 
 VEHICLE, GROUND = "vehicle", "ground"
@@ -79,6 +79,7 @@ class CoreConfig:
     tlm_timeout: float = 0.5         # s of wall time without telemetry → blind level hold
     lockstep_wait: float = 0.0       # s of wall time to wait for a tick's nominal (0: not lockstep)
     allow: tuple[str, ...] = ()      # bypass setpoints let through (names from BYPASS_SETPOINTS)
+    est_k: float = EST_K_DEFAULT     # barriers enforced k·σ of the estimate inside their limits (QS_EST_K)
 
 
 class CompanionCore:
@@ -116,16 +117,23 @@ class CompanionCore:
 
     # -- params -------------------------------------------------------------------------------
     def param_names(self) -> list[str]:
-        return self.barriers.param_names() + ["QS_CMD_TMO", "QS_TLM_TMO"]
+        return self.barriers.param_names() + ["QS_CMD_TMO", "QS_TLM_TMO", "QS_EST_K"]
 
     def get_param(self, name: str) -> float:
         if name == "QS_CMD_TMO":
             return self.cfg.cmd_timeout
         if name == "QS_TLM_TMO":
             return self.cfg.tlm_timeout
+        if name == "QS_EST_K":
+            return self.cfg.est_k
         return self.barriers.get_param(name)
 
     def set_param(self, name: str, value: float) -> str | None:
+        if name == "QS_EST_K":
+            if not (math.isfinite(value) and 0.0 <= value <= 5.0):
+                return f"{name}: must be within 0 .. 5 (sigmas), got {value}"
+            self.cfg.est_k = value
+            return None
         if name in ("QS_CMD_TMO", "QS_TLM_TMO"):
             if not (math.isfinite(value) and 0.05 <= value <= 30.0):
                 return f"{name}: must be within 0.05 .. 30 s, got {value}"
@@ -193,6 +201,7 @@ class CompanionCore:
             out += self._say(mavlink.MAV_SEVERITY_NOTICE, "telemetry back: resuming")
         state = self.estimator.state()
         self.filter.observe(state)
+        self.filter.margins = estimation_margins(*self.estimator.std(), self.cfg.est_k)
         if not self.engaged:
             return out
         if self.cfg.lockstep_wait > 0 and self._nominal_stamp < t and self.hold is None:
@@ -225,7 +234,7 @@ class CompanionCore:
         # same barriers as any other command (the hold must stay inside the set too).
         nom = nominal_command(state, pos, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), yaw, self.profile.control,
                               self.model, self.profile.actuator.thrust_max)
-        safe, rec = certify(state, nom, self.barriers, self.profile, self.model)
+        safe, rec = certify(state, nom, self.barriers, self.profile, self.model, margins=self.filter.margins)
         self.counters.holds += 1
         return out + self._send_safe(safe, rec, state.t, now)
 

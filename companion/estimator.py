@@ -56,7 +56,8 @@ Estimate RMS / raw RMS against the truth (3-vector norms; seeds 1 | 2, same for 
 to ±0.0001): position 0.0025 / 0.0346 m (×14), velocity 0.0043–0.0051 / 0.0866 m/s (×17–20),
 attitude 0.0004 / 0.0087 rad (×20), rates 0.0010–0.0013 / 0.0345 rad/s (×27–34).
 
-max_excess after entry on the truth, raw → kalman (mm or mm/s; seed 1 | seed 2):
+max_excess after entry on the truth, raw → kalman with no estimation margin (QS_EST_K = 0)
+(mm or mm/s; seed 1 | seed 2):
   altitude          z        −0.2 → −0.8 | +1.0 → −2.9     ż  +16.1 → +1.9 | +16.0 → +0.7
   lateral-position  x,y      +3.6 → +2.9 | +5.7 → +3.5
   lateral-velocity  ẋ,ẏ      −110 → −115 | −102 → −116  (raw: 2 | 1 infeasible steps; kalman 0 | 0)
@@ -68,7 +69,9 @@ is low-frequency (≈1.0–1.4 mm per axis after 10 s, not white: it is the part
 noise the filter cannot average out over its memory plus a ~1 mm/s velocity error from the
 attitude estimate), and it is exactly the band the barrier loop follows; the truth sits at the
 estimate's boundary minus that error, i.e. ≈2.5σ of it.  Raising the process noise makes it worse,
-not better (table above).  Barrier margins were not touched (out of scope).
+not better (table above).  So the filter enforces each barrier k·σ of the estimate (from P) inside
+its limits (companion.safety_filter.estimation_margins, QS_EST_K, default 2): then the worst position
+overshoot is 0.4 mm (k = 1: 1.9 mm) and velocity 0.2 mm/s, same seeds (README, "Estimation").
 Cost: ≈85–95 µs per tick (two messages, one fused update, state()) against 120–170 µs for the
 draft, measured on the same loaded 2-core machine.
 """
@@ -176,9 +179,15 @@ class StateEstimator:
 
     def state(self) -> VehicleState:
         self._flush()
-        x = self.kf.x[:, 0]
+        x = self.kf.x[:, 0].tolist()     # plain floats: the core's arithmetic is scalar
         return VehicleState(self.t, (x[0], x[1], x[2]), (x[6], x[7], x[8]),
                             euler_to_rotmat(x[3], x[4], x[5]), (x[9], x[10], x[11]))
+
+    def std(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """1-σ of the position and velocity estimates (from the covariance P)."""
+        self._flush()
+        d = np.sqrt(np.clip(np.diag(self.kf.P), 0.0, None)).tolist()
+        return (d[0], d[1], d[2]), (d[6], d[7], d[8])
 
     @property
     def disturbance(self) -> tuple[tuple[float, ...], tuple[float, ...]]:

@@ -22,7 +22,7 @@ until the next one arrives, dropped as stale after a bound, design §5) and coun
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from mavlink_msgs.profile import Profile
 
@@ -65,16 +65,42 @@ class FilterRecord:
         return self.thrust_status != "optimal" or self.torque_status != "optimal"
 
 
+# 2σ: measured (README, "Estimation"), k = 0 let the truth overshoot position limits by up to 3.5 mm at the
+# profile's noise, k = 1 by 1.9 mm, k = 2 by 0.4 mm; the cost is a set smaller by ~2σ (≈ 2–3 mm, 1–2 mm/s).
+EST_K_DEFAULT = 2.0
+
+
+def estimation_margins(std_pos, std_vel, k: float) -> dict[str, tuple[float, ...]]:
+    """How far inside its limits each barrier is enforced to cover the estimate's error: k·σ of the
+    constrained states (the filter sees the estimate; the safety claim is on the truth)."""
+    if k <= 0:
+        return {}
+    sx, sy, sz = (k * v for v in std_pos)
+    vx, vy, vz = (k * v for v in std_vel)
+    return {"altitude_position": (sz,), "altitude_velocity": (vz,), "altitude_combined": (sz, vz),
+            "lateral_position": (sx, sy), "lateral_velocity": (vx, vy)}
+
+
+def _tightened(b, margins):
+    """The barrier with its limits pulled in by the estimation margin (never below half)."""
+    m = margins.get(b.cfg.kind) if margins else None
+    if not m:
+        return b.cfg
+    return replace(b.cfg, limit=tuple(max(p - mi, 0.5 * p) for p, mi in zip(b.cfg.limit, m)))
+
+
 def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, profile: Profile,
-            model: Model, backend: str = "exact") -> tuple[RateCommand, FilterRecord]:
-    """The safe command for ``nominal`` at ``state``, and what the filter did."""
+            model: Model, backend: str = "exact", margins: dict | None = None) -> tuple[RateCommand, FilterRecord]:
+    """The safe command for ``nominal`` at ``state``, and what the filter did.
+
+    ``margins`` (see :func:`estimation_margins`) enforce each barrier that much inside its limits."""
     t0 = time.perf_counter()
     F_max = profile.actuator.thrust_max
     F_nom = min(max(nominal.F, 0.0), F_max)
 
     # 1. Thrust QP (eq:u1-qp-control).
     alt = barriers.active(ALTITUDE_KINDS)
-    alt_c = [barrier_constraint(b.cfg, b.poles, state, model) for b in alt]
+    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model) for b in alt]
     cons = thrust_input_constraints(F_max) + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(alt, alt_c)]
     res_F = qp.solve_projection((F_nom,), cons, backend=backend)
@@ -85,7 +111,7 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     rates_nom = (nominal.p, nominal.q, nominal.r)
     tau_nom = rates_to_torques(rates_nom, state.omega, model.inertia, profile.rate_gain)
     lat = barriers.active(LATERAL_KINDS)
-    lat_c = [barrier_constraint(b.cfg, b.poles, state, model, F=F_star) for b in lat]
+    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model, F=F_star) for b in lat]
     in_cons, tau_z = torque_input_constraints(profile, F_star, tau_nom[2])
     cons_M = list(in_cons) + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(lat, lat_c)]
@@ -134,6 +160,7 @@ class SafetyFilter:
     nominal_timeout: float = 0.5        # s of vehicle time a nominal stays valid
     backend: str = "exact"
     model: Model = None
+    margins: dict = field(default_factory=dict)   # estimation margins, set by the caller each step
     counters: FilterCounters = field(default_factory=FilterCounters)
     _nominal: RateCommand | None = None
     _nominal_t: float = float("-inf")
@@ -168,7 +195,8 @@ class SafetyFilter:
         return self._state
 
     def _step(self) -> tuple[RateCommand, FilterRecord]:
-        safe, rec = certify(self._state, self._nominal, self.barriers, self.profile, self.model, self.backend)
+        safe, rec = certify(self._state, self._nominal, self.barriers, self.profile, self.model, self.backend,
+                            self.margins)
         c = self.counters
         c.steps += 1
         c.intervened += rec.intervened

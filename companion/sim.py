@@ -29,7 +29,7 @@ from .config import BarrierSet
 from .estimator import StateEstimator
 from .metrics import barrier_figures, rms, tracking_errors_inside
 from .nominal import nominal_command
-from .safety_filter import certify
+from .safety_filter import EST_K_DEFAULT, certify, estimation_margins
 from .state import Model, VehicleState
 
 
@@ -85,7 +85,7 @@ def _sq_errors(est: VehicleState, truth: VehicleState) -> dict[str, float]:
 
 def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True, noise: float | None = None,
         estimator: str = "auto", duration: float | None = None, truth_path: str | Path | None = None,
-        seed: int | None = None, keep_records: bool = False, progress=None) -> SimResult:
+        seed: int | None = None, keep_records: bool = False, progress=None, est_k: float = EST_K_DEFAULT) -> SimResult:
     """Fly ``scn`` in-process; the truth rows come back as columns (and to ``truth_path``)."""
     profile = profile or load_profile(scn.profile)
     noise = scn.noise if noise is None else noise
@@ -143,7 +143,8 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
             cmd = nominal_command(est, r_d, v_d, a_d, scn.reference.yaw_at(t), profile.control, model,
                                   profile.actuator.thrust_max)
             if filtered:
-                cmd, rec = certify(est, cmd, barriers, profile, model)
+                margins = estimation_margins(*kf.std(), est_k) if kf else {}
+                cmd, rec = certify(est, cmd, barriers, profile, model, margins=margins)
                 res.steps += 1
                 res.intervened += rec.intervened
                 res.infeasible += rec.infeasible

@@ -52,16 +52,15 @@ def test_velocity_overshoot_at_most_half_of_raw(unified):
 
 
 def test_position_overshoot_with_filter_is_no_worse_than_raw(unified):
-    """Halving (≤ 3 mm) is NOT reached: see the module docstring of companion/estimator.py."""
     _, raw = unified["raw"]
     _, kal = unified["kalman"]
     for kind in ("altitude_position", "lateral_position"):
         assert kal[kind] <= max(raw[kind], 0.006) + 0.001, kind
 
 
-@pytest.mark.xfail(reason="position overshoot 3.4 mm (unified s1) with the filter: the low-frequency position error "
-                          "(~1–1.4 mm/axis) is not halved by tuning alone (estimator docstring)", strict=False)
 def test_position_overshoot_at_most_half_of_raw(unified):
+    """Tuning alone left 3.4 mm (the slow ~1–1.4 mm/axis estimate error passes the loop); the filter
+    enforcing each barrier 2σ of the estimate inside its limits (QS_EST_K) brings it under 3 mm."""
     _, kal = unified["kalman"]
     assert kal["altitude_position"] <= 0.003 and kal["lateral_position"] <= 0.003
 
