@@ -99,8 +99,10 @@ class Children:
 
 
 def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool = False,
-                   progress=None) -> Path:
-    """Fly one experiment through plant + companion + pilot; the run directory."""
+                   progress=None, companion: bool = True, duration: float | None = None) -> Path:
+    """Fly one experiment through plant + companion + pilot; the run directory.
+
+    ``companion=False`` flies the pilot straight at the plant (the same flight, unguarded)."""
     scn = load_scenario(name)
     run = out / scn.name
     run.mkdir(parents=True, exist_ok=True)
@@ -117,7 +119,10 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     comp = [py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{pv}",
             "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", "none", "--scenario", scen,
             "--tlog", str(run / "flight.tlog"), "--records", str(run / "records.csv"), "--quiet"]
-    fly = [py, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}", "--scenario", scen, "--quiet"]
+    fly = [py, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}" if companion else f"udpout:127.0.0.1:{pv}",
+           "--scenario", scen, "--quiet"]
+    if duration is not None:
+        fly += ["--duration", f"{duration:g}"]
     if not realtime:
         plant.append("--lockstep")
         comp += ["--lockstep-wait", str(LOCKSTEP_WAIT)]
@@ -127,7 +132,8 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     kids = Children(run)
     try:
         kids.start("plant", plant)
-        kids.start("companion", comp)
+        if companion:
+            kids.start("companion", comp)
         time.sleep(0.3)          # both sockets bound before the pilot's first packet
         pilot = kids.start("fly", fly, stdout=subprocess.PIPE)
         deadline = time.monotonic() + 60.0 + (scn.duration * 1.5 if realtime else scn.duration * 3)
@@ -150,7 +156,8 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     m = T0_RE.search(summary)
     (run / "run.json").write_text(json.dumps({
         "scenario": scn.name, "reference_t0": float(m.group(1)) if m else 0.0, "lockstep": not realtime,
-        "noise": noise, "pilot": summary.strip(), "commands": {"plant": plant, "companion": comp, "fly": fly},
+        "noise": noise, "companion": companion, "pilot": summary.strip(),
+        "commands": {"plant": plant, "companion": comp if companion else None, "fly": fly},
     }, indent=2) + "\n")
     return run
 

@@ -1,0 +1,55 @@
+"""Issue 4's headline claim: the paper's unified experiment, noisy telemetry, lockstep, through
+``fly → companion → plant`` as three real processes over loopback UDP — checked on the plant's truth.
+
+Tolerance: 5 mm over a position limit and 10 mm/s over a velocity limit after entry.  The plant's
+telemetry noise is σ = 20 mm and 50 mm/s per axis; the companion filters it (Kalman, RMS error
+≈ 2.5 mm / 4 mm/s) and enforces each barrier 2σ of its estimate inside the limits, which left
+≤ 0.4 mm and ≤ 0.2 mm/s in-process (README, "Estimation").  A quarter of the raw σ (5 mm, 12 mm/s)
+is the bound a filter that works must meet; raw noise alone would exceed it.
+"""
+import pytest
+
+from companion import demo, report
+
+POS_TOL, VEL_TOL = 0.005, 0.010
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    out = tmp_path_factory.mktemp("unified")
+    guarded = demo.fly_experiment("unified", out / "guarded", noise=True, duration=20.0)
+    bare = demo.fly_experiment("unified", out / "bare", noise=True, companion=False, duration=20.0)
+    return report.summarize_run(guarded), report.summarize_run(bare)
+
+
+def test_unified_through_the_companion_holds_every_barrier_on_the_truth(flights):
+    s, _ = flights
+    assert s["source"] == "truth"
+    assert s["infeasible_steps"] == 0
+    for b in s["barriers"]:
+        tol = VEL_TOL if "velocity" in b["kind"] else POS_TOL
+        if b["kind"] == "tilt":
+            tol = 0.0
+        assert b["rows_after_entry"] > 1000
+        assert b["max_excess"] <= tol, f"{b['kind']}: {b['max_excess'] * 1000:.1f} over the limit after entry"
+
+
+def test_unified_states_starting_outside_enter_their_sets(flights):
+    s, _ = flights
+    outside = {b["kind"]: b for b in s["barriers"] if not b["started_inside"]}
+    assert {"lateral_velocity", "altitude_velocity"} <= set(outside)      # ẋ and ż start outside
+    for b in outside.values():
+        assert b["entry_times"] and b["entry_times"][0] < 3.0
+
+
+def test_unified_without_the_companion_breaks_the_barriers(flights):
+    _, bare = flights
+    worst = {b["kind"]: b["max_excess"] for b in bare["barriers"]}
+    assert worst["lateral_position"] > 0.5 and worst["altitude_position"] > 0.5
+    assert worst["lateral_velocity"] > 0.1
+
+
+def test_kalman_estimate_beats_raw_telemetry(flights):
+    s, _ = flights
+    for ch in ("position", "velocity"):
+        assert s["kalman_rms"][ch] * 4 < s["raw_noise_rms"][ch]
