@@ -119,7 +119,7 @@ def cmd_fly(args) -> int:
     profile = load_profile(args.profile or scn.profile)
     p = pilot.Pilot(scn, profile, target_system=args.target_system, rate_hz=args.rate_hz,
                     duration=args.duration, connect_timeout=args.connect_timeout,
-                    telemetry_timeout=args.telemetry_timeout, now=time.monotonic())
+                    telemetry_timeout=args.telemetry_timeout, now=time.monotonic(), clock=args.clock)
     try:
         link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
     except OSError as e:
@@ -187,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall s to wait for the autopilot's HEARTBEAT (default 10)")
     f.add_argument("--telemetry-timeout", type=_seconds, default=3.0,
                    help="wall s of silent telemetry before giving up (default 3)")
+    f.add_argument("--clock", choices=("offboard", "vehicle"), default="offboard",
+                   help="scenario t = 0 at OFFBOARD confirmed (default) or at the vehicle's boot (t = time_boot_ms)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
     f.set_defaults(func=cmd_fly)
 

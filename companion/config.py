@@ -29,6 +29,11 @@ LATERAL_KINDS = ("lateral_position", "lateral_velocity", "tilt")
 # velocity limits give first.  Actuator limits (priority 0) are never relaxed.
 PRIORITY = {"tilt": 1, "altitude_position": 2, "altitude_combined": 2, "lateral_position": 2,
             "altitude_velocity": 3, "lateral_velocity": 3}
+# Share of the lateral position barrier's centre-crossing speed p·(k0/24)^¼ allowed when no lateral
+# velocity barrier is configured: 1.8 m/s for the paper profile.  Measured (README, "Infeasibility"):
+# an open-loop pitch-and-hold pilot against lateral position ±2 m alone made 600 of 3000 torque QPs
+# infeasible and left the set by 0.4 m; with ±3 m/s still 208; with ±2 m/s none.
+IMPLIED_FRACTION = 0.5
 # Placeholders for kinds a scenario does not configure (disabled until enabled by parameter).
 _DEFAULTS = {"altitude_position": ((-3.0,), (2.0,)), "altitude_velocity": ((0.0,), (1.0,)),
              "altitude_combined": ((-3.0, 0.0), (2.0, 1.0)), "lateral_position": ((0.0, 0.0), (2.0, 2.0)),
@@ -58,10 +63,33 @@ class BarrierSet:
             _validate(full)
             self._cfg[cfg.kind] = full
         self.version = 0          # bumped on every change (for reporting)
+        self.auto_velocity = True  # QS_LV_AUTO: enforce the velocity limit position barriers need
 
     def active(self, kinds=None) -> list[ActiveBarrier]:
-        return [ActiveBarrier(c, c.poles) for k, c in self._cfg.items()
-                if c.enabled and (kinds is None or k in kinds)]
+        out = [ActiveBarrier(c, c.poles) for k, c in self._cfg.items()
+               if c.enabled and (kinds is None or k in kinds)]
+        if kinds is None or "lateral_velocity" in kinds:
+            implied = self.implied_velocity()
+            if implied is not None:
+                out.append(implied)
+        return out
+
+    def implied_velocity(self) -> ActiveBarrier | None:
+        """The lateral velocity barrier the lateral position barrier needs, when none is configured.
+
+        With r = 4 the position barrier's input gain vanishes at its centre, where its ECBF reduces to
+        k0 ≥ 24·Σ(v_i/p_i)⁴ (design §3): a vehicle crossing the centre faster than p·(k0/24)^¼ makes the
+        torque QP infeasible.  A pilot holding a tilt (an open-loop attitude-rate app) does exactly that
+        after being braked at one edge, so position alone is not a safe configuration.  Unless
+        QS_LV_AUTO = 0, a velocity barrier at IMPLIED_FRACTION of that crossing speed is enforced too.
+        """
+        lp, lv = self._cfg["lateral_position"], self._cfg["lateral_velocity"]
+        if not (self.auto_velocity and lp.enabled and not lv.enabled and lp.r == 4):
+            return None
+        k0 = math.prod(lp.poles)
+        limit = tuple(IMPLIED_FRACTION * p * (k0 / 24.0) ** 0.25 for p in lp.limit)
+        cfg = BarrierConfig("lateral_velocity", (0.0, 0.0), limit, 4, lv.poles, True)
+        return ActiveBarrier(cfg, lv.poles)
 
     def get(self, kind: str) -> BarrierConfig:
         return self._cfg[kind]
@@ -76,9 +104,11 @@ class BarrierSet:
             names += [f"QS_{code}_LIM{i + 1}" for i in range(n)]
             names.append(f"QS_{code}_R")
             names += [f"QS_{code}_POLE{i + 1}" for i in range(RELATIVE_DEGREE[kind])]
-        return names
+        return names + ["QS_LV_AUTO"]
 
     def get_param(self, name: str) -> float:
+        if name == "QS_LV_AUTO":
+            return 1.0 if self.auto_velocity else 0.0
         kind, field, idx = _split(name)
         c = self._cfg[kind]
         if field == "EN":
@@ -89,6 +119,12 @@ class BarrierSet:
 
     def set_param(self, name: str, value: float) -> str | None:
         """Apply one parameter; None on success, else the reason it was refused (nothing changed)."""
+        if name == "QS_LV_AUTO":
+            if value not in (0.0, 1.0):
+                return f"{name}: must be 0 or 1, got {value}"
+            self.auto_velocity = bool(value)
+            self.version += 1
+            return None
         try:
             kind, field, idx = _split(name)
         except KeyError:

@@ -120,7 +120,7 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
             "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", "none", "--scenario", scen,
             "--tlog", str(run / "flight.tlog"), "--records", str(run / "records.csv"), "--quiet"]
     fly = [py, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}" if companion else f"udpout:127.0.0.1:{pv}",
-           "--scenario", scen, "--quiet"]
+           "--scenario", scen, "--clock", "vehicle", "--quiet"]
     if duration is not None:
         fly += ["--duration", f"{duration:g}"]
     if not realtime:

@@ -111,7 +111,8 @@ class Pilot:
 
     def __init__(self, scenario: Scenario, profile: Profile, *, target_system: int = 1,
                  rate_hz: float | None = None, duration: float | None = None,
-                 connect_timeout: float = 10.0, telemetry_timeout: float = 3.0, now: float = 0.0):
+                 connect_timeout: float = 10.0, telemetry_timeout: float = 3.0, now: float = 0.0,
+                 clock: str = "offboard"):
         self.scn = scenario
         self.profile = profile
         self.model = Model.from_profile(profile)
@@ -149,7 +150,12 @@ class Pilot:
         self._confirm_after = 0           # heartbeats counted when the mode ACK came
         self._confirm_deadline = 0.0
         self._confirmed = False
-        self.t0_ms: int | None = None     # vehicle time of scenario t = 0
+        # Scenario t = 0: the first tick after OFFBOARD was confirmed ("offboard", MAVSDK-like), or
+        # the vehicle's boot ("vehicle": t = time_boot_ms, so a plant started airborne by the same
+        # scenario flies the experiment from its initial state, as the paper's figures do).
+        if clock not in ("offboard", "vehicle"):
+            raise ValueError(f"clock must be 'offboard' or 'vehicle', got {clock!r}")
+        self.t0_ms: int | None = 0 if clock == "vehicle" else None
         self.t = 0.0                      # scenario time of the last answered tick
         self._events = list(scenario.events)
         self.params: list[_ParamSet] = []

@@ -181,7 +181,9 @@ def banner(core: CompanionCore, vehicle: str, commander: str, gcs: list[str]) ->
         lines.append("  barriers: none enabled (commands pass the actuator limits only)")
     for b in act:
         c = b.cfg
-        lines.append(f"  barrier {c.kind}: centre {list(c.center)} limit ±{list(c.limit)} r={c.r} poles {list(b.poles)}")
+        implied = c.kind == "lateral_velocity" and not core.barriers.get("lateral_velocity").enabled
+        lines.append(f"  barrier {c.kind}: centre {list(c.center)} limit ±{[round(v, 3) for v in c.limit]} r={c.r} "
+                     f"poles {list(b.poles)}" + (" (implied by lateral_position; QS_LV_AUTO=0 disables)" if implied else ""))
     cfg = core.cfg
     lines.append(f"  failsafes: commander silent > {cfg.cmd_timeout:g} s -> braking hold; "
                  f"telemetry silent > {cfg.tlm_timeout:g} s -> blind level hold")
