@@ -178,7 +178,7 @@ def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = Fa
     summaries = []
     for i, name in enumerate(names):
         if not quiet:
-            print(f"[{i + 1}/{len(names)}] {name}: plant + companion + pilot over UDP "
+            print(f"[{i + 1}/{len(names)}] {load_scenario(name).name}: plant + companion + pilot over UDP "
                   f"({'real time' if realtime else 'lockstep'}, {'noisy' if noise else 'noise-free'})",
                   file=sys.stderr, flush=True)
         run = fly_experiment(name, out, noise=noise, realtime=realtime, progress=progress)

@@ -201,8 +201,7 @@ def draw_path3d(scn, profile, cols, path: Path) -> None:
     ax.set_zlabel("altitude (m)")
     ax.legend(loc="upper left")
     ax.set_title(f"{scn.name}: flight path inside the unified safe set (cyan)")
-    fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path)       # (no tight_layout: it warns on 3-D axes)
     plt.close(fig)
 
 
