@@ -24,7 +24,7 @@ directly.  What it does (issue 4):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from mavlink_msgs.attitude import euler_to_quat
 from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink

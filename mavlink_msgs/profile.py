@@ -236,25 +236,39 @@ def _parse(data: dict, where: str) -> Profile:
                    _num("attitude_loop.gain", al["gain"], positive=True), noise, control, poles)
 
 
-def builtin_profiles() -> list[str]:
-    return sorted(p.name[:-5] for p in resources.files(__package__).joinpath(BUILTIN_DIR).iterdir()
+def builtins(folder: str) -> list[str]:
+    """Names of the built-in TOML files in ``mavlink_msgs/<folder>/``."""
+    return sorted(p.name[:-5] for p in resources.files(__package__).joinpath(folder).iterdir()
                   if p.name.endswith(".toml"))
+
+
+def read_toml(folder: str, what: str, name_or_path: str) -> tuple[dict, str]:
+    """(data, where) of a built-in ``<folder>/<name>.toml`` or of a file; ProfileError says what is wrong."""
+    names = builtins(folder)
+    if name_or_path in names:
+        text = resources.files(__package__).joinpath(folder).joinpath(name_or_path + ".toml").read_text()
+        where = f"built-in {what} {name_or_path!r}"
+    else:
+        p = Path(name_or_path)
+        if not p.is_file():
+            raise ProfileError(f"{what} {name_or_path!r}: not a built-in ({', '.join(names)}) and no such file")
+        try:
+            text = p.read_text()
+        except UnicodeDecodeError as e:
+            raise ProfileError(f"{p}: not UTF-8 text: {e}") from None
+        where = str(p)
+    try:
+        return tomllib.loads(text), where
+    except tomllib.TOMLDecodeError as e:
+        raise ProfileError(f"{where}: not valid TOML: {e}") from None
+
+
+def builtin_profiles() -> list[str]:
+    return builtins(BUILTIN_DIR)
 
 
 def load_profile(name_or_path: str) -> Profile:
     """A built-in profile by name, or a TOML file by path; ProfileError says what is wrong."""
-    if name_or_path in builtin_profiles():
-        res = resources.files(__package__).joinpath(BUILTIN_DIR).joinpath(name_or_path + ".toml")
-        text, where = res.read_text(), f"built-in profile {name_or_path!r}"
-    else:
-        p = Path(name_or_path)
-        if not p.is_file():
-            raise ProfileError(f"profile {name_or_path!r}: not a built-in ({', '.join(builtin_profiles())}) "
-                               f"and no such file")
-        text, where = p.read_text(), str(p)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ProfileError(f"{where}: not valid TOML: {e}") from None
+    data, where = read_toml(BUILTIN_DIR, "profile", name_or_path)
     prof = _parse(data, where)
     return Profile(**{f.name: getattr(prof, f.name) for f in fields(prof) if f.name != "path"}, path=where)

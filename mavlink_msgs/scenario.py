@@ -44,12 +44,9 @@ parameter events.  Loading is strict (unknown/missing keys are errors)::
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 
-from .profile import RELATIVE_DEGREE, ProfileError, _num, _vec, check_keys
+from .profile import RELATIVE_DEGREE, ProfileError, _num, _vec, builtins, check_keys, read_toml
 
 BUILTIN_DIR = "scenarios"
 # How many states each barrier kind constrains (its centre/limit length); tilt takes one angle.
@@ -191,22 +188,10 @@ def parse_scenario(data: dict, where: str) -> Scenario:
 
 
 def builtin_scenarios() -> list[str]:
-    d = resources.files(__package__).joinpath(BUILTIN_DIR)
-    return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml"))
+    return builtins(BUILTIN_DIR)
 
 
 def load_scenario(name_or_path: str) -> Scenario:
-    if name_or_path in builtin_scenarios():
-        text = resources.files(__package__).joinpath(BUILTIN_DIR).joinpath(name_or_path + ".toml").read_text()
-        where = f"built-in scenario {name_or_path!r}"
-    else:
-        p = Path(name_or_path)
-        if not p.is_file():
-            raise ProfileError(f"scenario {name_or_path!r}: not a built-in ({', '.join(builtin_scenarios())}) "
-                               f"and no such file")
-        text, where = p.read_text(), str(p)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ProfileError(f"{where}: not valid TOML: {e}") from None
+    """A built-in scenario by name, or a TOML file by path; ProfileError says what is wrong."""
+    data, where = read_toml(BUILTIN_DIR, "scenario", name_or_path)
     return parse_scenario(data, where)
