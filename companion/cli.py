@@ -2,6 +2,7 @@
 
     safety-companion sim --scenario NAME|FILE|all [--out DIR] [--no-filter] [--noise none|X] ...
     safety-companion fly --connect CONN --scenario NAME|FILE [--rate-hz tick|HZ] [--duration S] ...
+    safety-companion bench [--steps N] [--seconds S] [--json FILE] [--parts stages,latency,...]
 
 Bad profiles, scenarios or options are a clear message on stderr and exit status 2.
 """
@@ -153,6 +154,14 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from . import bench   # the composition: imports plant, runs processes
+
+    args.argv = sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "bench" else []
+    bench.run(args)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="safety-companion", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -219,6 +228,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="redraw the figures and summary of a saved run (or a directory of runs)")
     rp.add_argument("path")
     rp.set_defaults(func=cmd_report)
+
+    from .bench import add_parser as _bench_parser
+    _bench_parser(sub)
+    sub.choices["bench"].set_defaults(func=cmd_bench)
     return p
 
 

@@ -1,0 +1,650 @@
+"""``safety-companion bench``: what one control step costs, what the companion adds, how fast it all runs.
+
+A composition module (like ``sim`` and ``demo``): it may import ``plant``.  Five parts (issue 6):
+
+1. **Per-stage cost of one control step**, median and p99 over ``--steps`` ticks of a recorded noisy
+   unified flight (the real telemetry datagrams and nominals of an in-process flight through
+   :class:`~companion.core.CompanionCore`, replayed stage by stage): decode, Kalman update, barrier
+   derivatives, thrust QP, torque QP, encode; the real ``certify`` call; and the whole core
+   (telemetry messages → safe command; nominal → safe command).
+2. **Latency added over loopback**, in one run, against raw UDP forwarding and a bare pymavlink relay
+   (decode, re-encode, send): a load generator streams SET_ATTITUDE_TARGET at 250 Hz and 1 kHz through
+   the relay to a fake vehicle, which replays the recorded flight's telemetry back (ATTITUDE,
+   ATTITUDE_QUATERNION, LOCAL_POSITION_NED at 250 Hz, like the plant) so the companion has a state.
+   Commands are matched at the sink by a sequence number carried in the yaw rate (the filter passes
+   yaw, design §3): ``r = (k mod 4096 + 1)·2⁻¹⁶`` rad/s, exact in float32.
+3. **Highest lossless command rate**: 250, 500, 1000, 2000, 4000, … Hz until a command is lost or
+   answered later than ``LATE_S`` (a backlog).
+4. **Plant physics real-time factor** at 1 kHz (:mod:`plant.bench`) and the **lockstep loop** over UDP
+   (plant + companion + fly, :func:`companion.demo.fly_experiment`), in simulated s per wall s.
+5. **OSQP at its default settings vs the exact solver**, on the flight's own QPs: time and max violation.
+
+    safety-companion bench [--steps 10000] [--seconds 3] [--json FILE] [--parts stages,latency,...]
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import select
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mavlink_msgs.dialect import mavlink, new_encoder
+from mavlink_msgs.messages import AttitudeTarget
+from mavlink_msgs.profile import load_profile
+from mavlink_msgs.scenario import load_scenario
+
+from . import qp
+from .actuation import torque_input_constraints
+from .barriers import barrier_constraint
+from .bridge import rates_to_torques
+from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
+from .core import VEHICLE, CompanionCore, CoreConfig
+from .estimator import StateEstimator
+from .nominal import RateCommand, nominal_command
+from .safety_filter import _tightened, certify
+
+PARTS = ("stages", "latency", "sweep", "physics", "lockstep", "osqp")
+SCENARIO = "unified"
+SEQ_MOD = 4096
+SEQ_SCALE = 2.0 ** -16
+LATE_S = 0.02            # an answer later than this counts as a backlog, not a sustained rate
+PILOT_IDS = (245, 190)   # the load generator speaks as an offboard app
+
+
+def _log(msg: str, end: str = "\n") -> None:
+    print(msg, end=end, file=sys.stderr, flush=True)
+
+
+def _stats(ns: list[int]) -> dict:
+    s = sorted(ns)
+    n = len(s)
+    return {"n": n, "median_us": statistics.median(s) / 1e3, "p99_us": s[min(n - 1, int(0.99 * n))] / 1e3,
+            "max_us": s[-1] / 1e3}
+
+
+# ------------------------------------------------------------------------------------------------
+# 1. A recorded flight and the per-stage replay
+
+
+@dataclass
+class Tick:
+    tlm: list[bytes]            # the tick's telemetry datagrams (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED)
+    nominal: bytes              # the pilot's SET_ATTITUDE_TARGET answering it
+    nominal_cmd: RateCommand
+    state: object               # the estimate the filter saw
+    margins: dict
+    alt: list                   # active barriers at this tick
+    lat: list
+    sent: tuple                 # (F newtons, (p, q, r)) the estimator was told was sent
+
+
+@dataclass
+class Flight:
+    profile: object
+    scenario: object
+    ticks: list[Tick] = field(default_factory=list)
+
+
+def record_flight(steps: int, progress=None) -> Flight:
+    """Fly the unified scenario in-process through a CompanionCore with real MAVLink bytes."""
+    from . import sim     # plant dynamics
+    scn = load_scenario(SCENARIO)
+    profile = load_profile(scn.profile)
+    v = sim.make_vehicle(scn, profile, noise=scn.noise, seed=scn.seed)
+    core = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
+    venc, penc = new_encoder(1, 1), new_encoder(*PILOT_IDS)
+    parser = mavlink.MAVLink(None)
+    F_max = profile.actuator.thrust_max
+    events = list(scn.events)
+    fl = Flight(profile, scn)
+    sent: list = []
+    orig = core.estimator.command_sent
+
+    def spy(F, rates):
+        sent.append((F, tuple(rates)))
+        orig(F, rates)
+    core.estimator.command_sent = spy
+    for k in range(steps):
+        t = v.t
+        while events and events[0].t <= t:
+            for name, val in events.pop(0).set.items():
+                core.set_param(name, val)
+        m = v.sensors.measure(v.state)
+        ms = v.time_ms
+        msgs = [mavlink.MAVLink_attitude_message(ms, *m.euler, *m.rates),
+                mavlink.MAVLink_attitude_quaternion_message(ms, *m.quat, *m.rates),
+                mavlink.MAVLink_local_position_ned_message(ms, *m.position, *m.velocity)]
+        tlm = [x.pack(venc) for x in msgs]
+        for raw in tlm:
+            for msg in parser.parse_buffer(raw) or []:
+                core.from_vehicle(msg, raw, 0.0)
+        est = core.filter.state
+        r_d, v_d, a_d = scn.reference.derivatives(t)
+        nom = nominal_command(est, r_d, v_d, a_d, scn.reference.yaw_at(t), profile.control, core.model, F_max)
+        thrust = profile.thrust_curve.to_normalized(nom.F, F_max)
+        sp = AttitudeTarget.rates_thrust(nom.p, nom.q, nom.r, thrust, time_boot_ms=ms).to_msg().pack(penc)
+        margins = dict(core.filter.margins)
+        alt, lat = core.barriers.active(ALTITUDE_KINDS), core.barriers.active(LATERAL_KINDS)
+        nominal_cmd = RateCommand(profile.thrust_curve.to_newtons(thrust, F_max), nom.p, nom.q, nom.r)
+        del sent[:]
+        outs = []
+        for msg in parser.parse_buffer(sp) or []:
+            outs = core.from_ground(msg, sp, 0.0)
+        core.new_records.clear()
+        safe = [o.msg for o in outs if o.to == VEHICLE and o.msg is not None]
+        if safe:
+            v.autopilot.accept_setpoint(AttitudeTarget.from_msg(safe[-1]), t)
+        fl.ticks.append(Tick(tlm, sp, nominal_cmd, est, margins, alt, lat, sent[-1] if sent else None))
+        v.advance_tick()
+        if progress and k % 500 == 0:
+            progress(k / steps)
+    return fl
+
+
+def _certify_stages(tk: Tick, profile, model, ns: dict) -> tuple:
+    """certify()'s steps, timed one by one (the same calls in the same order as safety_filter.certify)."""
+    pc = time.perf_counter_ns
+    state, nominal, margins = tk.state, tk.nominal_cmd, tk.margins
+    F_max = profile.actuator.thrust_max
+    t0 = pc()
+    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model) for b in tk.alt]
+    t1 = pc()
+    F_nom = min(max(nominal.F, 0.0), F_max)
+    cons = qp.thrust_input_constraints(F_max) + [
+        qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(tk.alt, alt_c)]
+    res_F = qp.solve_projection((F_nom,), cons)
+    t2 = pc()
+    F_star = res_F.u[0]
+    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model, F=F_star) for b in tk.lat]
+    t3 = pc()
+    tau_nom = rates_to_torques((nominal.p, nominal.q, nominal.r), state.omega, model.inertia, profile.rate_gain)
+    in_cons, _ = torque_input_constraints(profile, F_star, tau_nom[2])
+    cons_M = list(in_cons) + [
+        qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(tk.lat, lat_c)]
+    res_M = qp.solve_projection((tau_nom[0], tau_nom[1]), cons_M)
+    t4 = pc()
+    ns["barriers"].append((t1 - t0) + (t3 - t2))
+    ns["thrust_qp"].append(t2 - t1)
+    ns["torque_qp"].append(t4 - t3)
+    return ((F_nom,), cons, res_F), ((tau_nom[0], tau_nom[1]), cons_M, res_M)
+
+
+def bench_stages(fl: Flight, progress=None) -> tuple[dict, list]:
+    """Per-stage cost over every recorded tick; also returns QP instances for part 5."""
+    pc = time.perf_counter_ns
+    profile, scn = fl.profile, fl.scenario
+    core0 = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
+    model = core0.model
+    keys = ("decode", "kalman", "barriers", "thrust_qp", "torque_qp", "encode", "certify")
+    ns: dict[str, list[int]] = {k: [] for k in keys}
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    enc = new_encoder(1, 191)
+    est = StateEstimator(profile, noise_scale=scn.noise)
+    qps = []
+    n = len(fl.ticks)
+    # decode, Kalman, barriers + QPs, certify, encode
+    for i, tk in enumerate(fl.ticks):
+        t0 = pc()
+        msgs = []
+        for raw in tk.tlm:
+            msgs += parser.parse_buffer(raw) or []
+        nom = parser.parse_buffer(tk.nominal)
+        t1 = pc()
+        ns["decode"].append(t1 - t0)
+        att, lpos = msgs[0], msgs[2]
+        t0 = pc()
+        est.update_position(lpos.time_boot_ms / 1000.0, (lpos.x, lpos.y, lpos.z), (lpos.vx, lpos.vy, lpos.vz))
+        est.update_attitude(att.time_boot_ms / 1000.0, (att.roll, att.pitch, att.yaw),
+                            (att.rollspeed, att.pitchspeed, att.yawspeed))
+        est.state()
+        est.std()
+        t1 = pc()
+        ns["kalman"].append(t1 - t0)
+        if tk.sent is not None:
+            est.command_sent(*tk.sent)
+        inst = _certify_stages(tk, profile, model, ns)
+        if i % max(1, n // 500) == 0:
+            qps.append(inst)
+        t0 = pc()
+        safe, _ = certify(tk.state, tk.nominal_cmd, core0.barriers, profile, model, margins=tk.margins)
+        t1 = pc()
+        ns["certify"].append(t1 - t0)
+        t0 = pc()
+        thrust = profile.thrust_curve.to_normalized(safe.F, profile.actuator.thrust_max)
+        AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=nom[0].time_boot_ms,
+                                    target_system=1, target_component=1).to_msg().pack(enc)
+        t1 = pc()
+        ns["encode"].append(t1 - t0)
+        if progress and i % 1000 == 0:
+            progress(0.5 * i / n)
+    ns["total"] = [sum(ns[k][i] for k in ("decode", "kalman", "barriers", "thrust_qp", "torque_qp", "encode"))
+                   for i in range(n)]
+    ns["compute"] = [sum(ns[k][i] for k in ("kalman", "barriers", "thrust_qp", "torque_qp")) for i in range(n)]
+    # The whole core, fed the same (pre-decoded) messages: telemetry tick -> safe; nominal -> safe.
+    core = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
+    dec = [([m for raw in tk.tlm for m in parser.parse_buffer(raw) or []], parser.parse_buffer(tk.nominal)[0])
+           for tk in fl.ticks]
+    ns["core_tick"], ns["core_nominal"] = [], []
+    ev = list(scn.events)
+    for i, ((tl, nomm), tk) in enumerate(zip(dec, fl.ticks)):
+        while ev and ev[0].t <= tl[0].time_boot_ms / 1000.0:
+            for name, val in ev.pop(0).set.items():
+                core.set_param(name, val)
+        t0 = pc()
+        out = []
+        for m, raw in zip(tl, tk.tlm):
+            out += core.from_vehicle(m, raw, 0.0)
+        t1 = pc()
+        out2 = core.from_ground(nomm, tk.nominal, 0.0)
+        t2 = pc()
+        core.new_records.clear()
+        if any(o.to == VEHICLE for o in out):
+            ns["core_tick"].append(t1 - t0)
+        if any(o.to == VEHICLE for o in out2):
+            ns["core_nominal"].append(t2 - t1)
+        if progress and i % 1000 == 0:
+            progress(0.5 + 0.5 * i / n)
+    return {k: _stats(v) for k, v in ns.items() if v}, qps
+
+
+STAGE_ROWS = (("decode", "decode (pymavlink: one tick's 3 telemetry datagrams + the nominal)"),
+              ("kalman", "Kalman update (update_position + update_attitude + state + std)"),
+              ("barriers", "barrier derivatives (every active barrier's ECBF row)"),
+              ("thrust_qp", "thrust QP (exact, with its rows)"),
+              ("torque_qp", "torque QP (exact, with its rows)"),
+              ("encode", "encode (the safe SET_ATTITUDE_TARGET)"),
+              ("total", "total of the stages"),
+              ("compute", "compute: Kalman + barriers + both QPs (goal <= 50 us)"),
+              ("certify", "certify() as called (barriers + both QPs + record)"),
+              ("core_tick", "CompanionCore: a tick's telemetry -> safe command"),
+              ("core_nominal", "CompanionCore: a nominal -> safe command"))
+
+
+# ------------------------------------------------------------------------------------------------
+# 2, 3. Latency over loopback
+
+
+def relay_main(argv: list[str]) -> int:
+    """``python -m companion.bench relay raw|pymavlink VEHICLE_PORT COMMANDER_PORT``: the floors."""
+    mode, vport, cport = argv[0], int(argv[1]), int(argv[2])
+    socks = []
+    for port in (vport, cport):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        s.setblocking(False)
+        socks.append((s, ("127.0.0.1", port)))
+    (vs, vaddr), (gs, gaddr) = socks
+    other = {vs.fileno(): (gs, gaddr), gs.fileno(): (vs, vaddr)}
+    parsers = {vs.fileno(): mavlink.MAVLink(None), gs.fileno(): mavlink.MAVLink(None)}
+    for p in parsers.values():
+        p.robust_parsing = True
+    enc = new_encoder(1, 191)
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                           0, 0, mavlink.MAV_STATE_ACTIVE, 3)
+    next_hb = 0.0
+    raw = mode == "raw"
+    while True:
+        now = time.monotonic()
+        if now >= next_hb:
+            next_hb = now + 1.0
+            b = hb.pack(enc)
+            vs.sendto(b, vaddr)
+            gs.sendto(b, gaddr)
+        r, _, _ = select.select([vs, gs], [], [], 0.01)
+        for s in r:
+            dst, addr = other[s.fileno()]
+            parser = parsers[s.fileno()]
+            while True:
+                try:
+                    data = s.recv(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except ConnectionRefusedError:
+                    continue
+                try:
+                    if raw:
+                        dst.sendto(data, addr)
+                    else:
+                        for m in parser.parse_buffer(data) or []:
+                            dst.sendto(m.pack(enc), addr)
+                except ConnectionRefusedError:
+                    pass
+
+
+def _relay_cmd(kind: str, vport: int, cport: int) -> list[str]:
+    py = sys.executable
+    if kind == "companion":
+        return [py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{vport}", "--commander",
+                f"udpout:127.0.0.1:{cport}", "--gcs", "none", "--scenario", SCENARIO, "--quiet"]
+    return [py, "-m", "companion.bench", "relay", kind, str(vport), str(cport)]
+
+
+def _udp(port: int = 0) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", port))
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    s.setblocking(False)
+    return s
+
+
+def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: float = 0.6) -> dict:
+    """Commands at ``rate_hz`` through relay ``kind`` to a fake vehicle replaying the flight's telemetry."""
+    vsock, gsock = _udp(), _udp()
+    vport, cport = vsock.getsockname()[1], gsock.getsockname()[1]
+    proc = subprocess.Popen(_relay_cmd(kind, vport, cport), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            stdin=subprocess.DEVNULL)
+    vpeer = gpeer = None
+    vparser = mavlink.MAVLink(None)
+    vparser.robust_parsing = True
+    penc = new_encoder(*PILOT_IDS)
+    pc = time.perf_counter
+    try:
+        deadline = pc() + 20.0
+        while (vpeer is None or gpeer is None) and pc() < deadline:   # the relay says hello (HEARTBEAT)
+            r, _, _ = select.select([vsock, gsock], [], [], 0.05)
+            for s in r:
+                try:
+                    _, addr = s.recvfrom(65535)
+                except BlockingIOError:
+                    continue
+                if s is vsock:
+                    vpeer = addr
+                else:
+                    gpeer = addr
+            if proc.poll() is not None:
+                raise RuntimeError(f"{kind} relay exited (status {proc.returncode})")
+        if vpeer is None or gpeer is None:
+            raise RuntimeError(f"{kind} relay did not start")
+        ticks = fl.ticks
+        tick_dt, cmd_dt = 1.0 / 250.0, 1.0 / rate_hz
+        t_start = pc()
+        t_measure, t_stop = t_start + warmup, t_start + warmup + seconds
+        next_tlm = next_cmd = t_start
+        ti, k = 0, 0
+        sent_t: dict[int, float] = {}      # seq -> send time (measured commands only)
+        pending: dict[int, int] = {}       # residue -> seq
+        lat: list[float] = []
+        outputs = 0
+        cur_ms = 0
+        drain_until = None
+        while True:
+            now = pc()
+            if drain_until is None and now >= t_stop:
+                drain_until = now + 0.5
+            if drain_until is not None and (now >= drain_until or not pending):
+                break
+            if drain_until is None:
+                while now >= next_tlm and ti < len(ticks):
+                    for raw in ticks[ti].tlm:
+                        vsock.sendto(raw, vpeer)
+                    cur_ms = int(round(ticks[ti].state.t * 1000))
+                    ti += 1
+                    next_tlm += tick_dt
+                while now >= next_cmd:
+                    nom = ticks[max(ti - 1, 0)].nominal_cmd
+                    thrust = fl.profile.thrust_curve.to_normalized(nom.F, fl.profile.actuator.thrust_max)
+                    r_seq = (k % SEQ_MOD + 1) * SEQ_SCALE
+                    b = AttitudeTarget.rates_thrust(nom.p, nom.q, r_seq, thrust, time_boot_ms=cur_ms).to_msg().pack(penc)
+                    ts = pc()
+                    gsock.sendto(b, gpeer)
+                    if ts >= t_measure:
+                        sent_t[k] = ts
+                        pending[k % SEQ_MOD] = k
+                    k += 1
+                    next_cmd += cmd_dt
+                    now = pc()
+                timeout = max(0.0, min(next_tlm, next_cmd) - pc())
+            else:
+                timeout = 0.01
+            r, _, _ = select.select([vsock, gsock], [], [], timeout)
+            if vsock in r:
+                while True:
+                    try:
+                        data = vsock.recv(65535)
+                    except BlockingIOError:
+                        break
+                    ta = pc()
+                    for m in vparser.parse_buffer(data) or []:
+                        if m.get_type() != "SET_ATTITUDE_TARGET":
+                            continue
+                        outputs += 1
+                        res = int(round(m.body_yaw_rate / SEQ_SCALE)) - 1
+                        seq = pending.pop(res, None)
+                        if seq is not None:
+                            lat.append(ta - sent_t[seq])
+            if gsock in r:
+                while True:
+                    try:
+                        gsock.recv(65535)
+                    except BlockingIOError:
+                        break
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        vsock.close()
+        gsock.close()
+    n = len(sent_t)
+    out = {"relay": kind, "rate_hz": rate_hz, "seconds": seconds, "sent": n, "answered": len(lat),
+           "lost": n - len(lat), "late": sum(1 for x in lat if x > LATE_S), "outputs": outputs}
+    if lat:
+        s = sorted(lat)
+        out.update(p50_us=statistics.median(s) * 1e6, p99_us=s[min(len(s) - 1, int(0.99 * len(s)))] * 1e6,
+                   max_us=s[-1] * 1e6)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# 5. OSQP vs exact
+
+
+def _violation(cons, u) -> float:
+    worst = 0.0
+    for c in cons:
+        na = math.sqrt(sum(a * a for a in c.a))
+        if na == 0.0:
+            continue
+        g = (sum(a * x for a, x in zip(c.a, u)) + c.b) / na
+        worst = max(worst, -g)
+    return worst
+
+
+def bench_osqp(qps: list) -> dict:
+    out = {}
+    for j, name in ((0, "thrust_qp"), (1, "torque_qp")):
+        row = {}
+        for label, settings in (("osqp_default", qp.OSQP_DEFAULT), ("osqp_tight", qp.OSQP_TIGHT)):
+            ts, viol, dist = [], 0.0, 0.0
+            for inst in qps:
+                u0, cons, res = inst[j]
+                t0 = time.perf_counter_ns()
+                x, _, _ = qp.osqp_solve(u0, [c.a for c in cons], [c.b for c in cons], settings)
+                ts.append(time.perf_counter_ns() - t0)
+                viol = max(viol, _violation(cons, x))
+                dist = max(dist, math.sqrt(sum((a - b) ** 2 for a, b in zip(x, res.u))))
+            row[label] = {**_stats(ts), "max_violation": viol, "max_distance_to_exact": dist}
+        ts, viol = [], 0.0
+        for inst in qps:
+            u0, cons, _ = inst[j]
+            t0 = time.perf_counter_ns()
+            r = qp.solve_projection(u0, cons)
+            ts.append(time.perf_counter_ns() - t0)
+            viol = max(viol, _violation(cons, r.u))
+        row["exact"] = {**_stats(ts), "max_violation": viol, "max_distance_to_exact": 0.0}
+        row["instances"] = len(qps)
+        out[name] = row
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# 4. Lockstep loop
+
+
+def bench_lockstep(sim_seconds: float) -> dict:
+    from .demo import fly_experiment
+    samples: list[tuple[float, float]] = []
+
+    def progress(_name, t, _total):
+        samples.append((time.perf_counter(), t))
+        _log(f"\r  lockstep: {t:5.1f} / {sim_seconds:g} s simulated", end="")
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        fly_experiment(SCENARIO, Path(d), progress=progress, duration=sim_seconds)
+        wall = time.perf_counter() - t0
+    _log("")
+    moving = [(w, t) for w, t in samples if t > 0.0]
+    steady = None
+    if len(moving) >= 2 and moving[-1][0] > moving[0][0]:
+        steady = (moving[-1][1] - moving[0][1]) / (moving[-1][0] - moving[0][0])
+    return {"scenario": SCENARIO, "sim_seconds": sim_seconds, "wall_s_with_startup": wall,
+            "rtf_with_startup": sim_seconds / wall, "rtf_steady": steady}
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def machine_info() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpus": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
+            "implementation": platform.python_implementation(), "platform": platform.platform(),
+            "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE")}
+
+
+def run(args) -> dict:
+    parts = set(args.parts.split(",")) if args.parts else set(PARTS)
+    unknown = parts - set(PARTS)
+    if unknown:
+        raise ValueError(f"--parts: unknown {sorted(unknown)}; choose from {','.join(PARTS)}")
+    out: dict = {"command": "safety-companion bench " + " ".join(args.argv), "machine": machine_info(),
+                 "load_before": os.getloadavg()}
+    m = out["machine"]
+    print(f"safety-companion bench: {m['cpus']} CPUs ({m['cpu']}), Python {m['python']}; "
+          f"load average {' '.join(f'{x:.2f}' for x in out['load_before'])}")
+    need_flight = parts & {"stages", "latency", "sweep", "osqp"}
+    fl = None
+    if need_flight:
+        n = max(args.steps, int(250 * (args.seconds + 1.0)) + 10)
+        t0 = time.perf_counter()
+        fl = record_flight(n, progress=lambda f: _log(f"\r  recording a {SCENARIO} flight: {f * 100:5.1f} %", end=""))
+        _log(f"\r  recorded {n} ticks of {SCENARIO} in {time.perf_counter() - t0:.1f} s" + " " * 20)
+    qps = []
+    if parts & {"stages", "osqp"}:
+        stages, qps = bench_stages(fl, progress=lambda f: _log(f"\r  per-stage replay: {f * 100:5.1f} %", end=""))
+        _log("")
+        if "stages" in parts:
+            out["stages"] = stages
+            print(f"\n1. one control step, {stages['kalman']['n']} ticks of a noisy {SCENARIO} flight (µs)")
+            print(f"   {'stage':70s} {'median':>8s} {'p99':>8s}")
+            for key, label in STAGE_ROWS:
+                if key in stages:
+                    s = stages[key]
+                    print(f"   {label:70s} {s['median_us']:8.1f} {s['p99_us']:8.1f}")
+    if "latency" in parts:
+        out["latency"] = []
+        print(f"\n2. latency added over loopback, command -> vehicle (µs), {args.seconds:g} s per run")
+        print(f"   {'relay':10s} {'rate':>6s} {'sent':>6s} {'lost':>5s} {'late':>5s} {'p50':>8s} {'p99':>8s} {'max':>8s}")
+        for rate in (250.0, 1000.0):
+            row = {}
+            for kind in ("raw", "pymavlink", "companion"):
+                _log(f"  latency: {kind} at {rate:g} Hz ...")
+                r = latency_run(kind, rate, args.seconds, fl)
+                out["latency"].append(r)
+                row[kind] = r
+                print(f"   {kind:10s} {rate:6.0f} {r['sent']:6d} {r['lost']:5d} {r['late']:5d} "
+                      f"{r.get('p50_us', math.nan):8.0f} {r.get('p99_us', math.nan):8.0f} {r.get('max_us', math.nan):8.0f}")
+            c, b = row["companion"], row["pymavlink"]
+            if "p50_us" in c and "p50_us" in b:
+                ratio = {q: c[q] / b[q] for q in ("p50_us", "p99_us", "max_us")}
+                out.setdefault("latency_ratio_companion_vs_pymavlink", {})[f"{rate:g}"] = ratio
+                print(f"   companion / bare pymavlink relay at {rate:g} Hz: p50 x{ratio['p50_us']:.2f}, "
+                      f"p99 x{ratio['p99_us']:.2f}, max x{ratio['max_us']:.2f} (goal <= 1.5)")
+    if "sweep" in parts:
+        rates = [float(x) for x in args.rates.split(",")]
+        sweep, best = [], None
+        print(f"\n3. highest command rate with zero loss (lost = never answered, late = answered > {LATE_S * 1e3:g} ms)")
+        for rate in rates:
+            _log(f"  sweep: companion at {rate:g} Hz ...")
+            r = latency_run("companion", rate, args.seconds, fl)
+            sweep.append(r)
+            ok = r["lost"] == 0 and r["late"] == 0 and r["sent"] > 0
+            print(f"   {rate:7.0f} Hz: sent {r['sent']}, lost {r['lost']}, late {r['late']}, "
+                  f"p50 {r.get('p50_us', math.nan):.0f} µs, p99 {r.get('p99_us', math.nan):.0f} µs"
+                  + ("" if ok else "  <- not sustained"))
+            if not ok:
+                break
+            best = rate
+        out["sweep"] = {"runs": sweep, "max_lossless_hz": best}
+        print(f"   highest lossless rate: {best:g} Hz" if best else "   no rate was lossless")
+    if "physics" in parts:
+        from plant import bench as pbench
+        from mavlink_msgs.profile import builtin_profiles
+        out["physics_rtf"] = {}
+        print(f"\n4. plant physics at 1 kHz ({args.physics_seconds:g} s simulated), plant.bench.physics_rtf")
+        for name in builtin_profiles():
+            _log(f"  physics: {name} ...")
+            rtf = pbench.physics_rtf(name, args.physics_seconds)
+            out["physics_rtf"][name] = rtf
+            print(f"   profile {name:16s}: {rtf:7.1f}x real time")
+    if "lockstep" in parts:
+        ls = bench_lockstep(args.lockstep_seconds)
+        out["lockstep"] = ls
+        print(f"   lockstep loop over UDP (plant + companion + fly, {SCENARIO}, {ls['sim_seconds']:g} s): "
+              f"{ls['rtf_steady'] or math.nan:.1f}x real time steady, {ls['rtf_with_startup']:.1f}x with start-up")
+    if "osqp" in parts:
+        _log("  osqp ...")
+        res = bench_osqp(qps)
+        out["osqp"] = res
+        print(f"\n5. the flight's QPs through OSQP vs the exact solver ({res['thrust_qp']['instances']} instances each)")
+        print(f"   {'QP':10s} {'solver':13s} {'median µs':>10s} {'p99 µs':>10s} {'max violation':>14s} {'max |u - exact|':>16s}")
+        for name in ("thrust_qp", "torque_qp"):
+            for label in ("exact", "osqp_default", "osqp_tight"):
+                s = res[name][label]
+                print(f"   {name:10s} {label:13s} {s['median_us']:10.1f} {s['p99_us']:10.1f} "
+                      f"{s['max_violation']:14.2e} {s['max_distance_to_exact']:16.2e}")
+    out["load_after"] = os.getloadavg()
+    print(f"\nload average before {' '.join(f'{x:.2f}' for x in out['load_before'])}, "
+          f"after {' '.join(f'{x:.2f}' for x in out['load_after'])}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2, default=float) + "\n")
+        print(f"wrote {args.json}")
+    return out
+
+
+def add_parser(sub) -> None:
+    b = sub.add_parser("bench", help="benchmarks: per-stage cost, latency added over loopback, max rate, "
+                       "plant and lockstep speed, OSQP vs exact")
+    b.add_argument("--steps", type=int, default=10000, help="ticks of the recorded flight for part 1 (default 10000)")
+    b.add_argument("--seconds", type=float, default=3.0, help="s per latency run (default 3)")
+    b.add_argument("--rates", default="250,500,1000,2000,4000,8000", help="command rates of the sweep (Hz)")
+    b.add_argument("--physics-seconds", type=float, default=5.0, help="simulated s per physics measurement")
+    b.add_argument("--lockstep-seconds", type=float, default=10.0, help="simulated s of the lockstep flight")
+    b.add_argument("--parts", help=f"comma-separated subset of {','.join(PARTS)} (default all)")
+    b.add_argument("--json", metavar="FILE", help="also write every figure as JSON")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "relay":
+        sys.exit(relay_main(sys.argv[2:]))
+    print("usage: safety-companion bench ...  (this module's own entry point is the relay)", file=sys.stderr)
+    sys.exit(2)
