@@ -1,0 +1,34 @@
+"""Smoke test of ``safety-companion bench``: it runs briefly and its output is well-formed.
+
+No timing assertions (issue 6): the figures depend on the machine and its load."""
+import json
+import math
+import subprocess
+import sys
+
+
+def test_bench_runs_briefly_and_writes_well_formed_json(tmp_path):
+    out = tmp_path / "bench.json"
+    p = subprocess.run([sys.executable, "-m", "companion", "bench", "--steps", "300", "--seconds", "0.4",
+                        "--rates", "250", "--physics-seconds", "0.2", "--parts", "stages,latency,sweep,physics,osqp",
+                        "--json", str(out)], capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr
+    for heading in ("1. one control step", "2. latency added", "3. highest command rate", "4. plant physics",
+                    "5. the flight's QPs"):
+        assert heading in p.stdout
+    data = json.loads(out.read_text())
+    assert data["machine"]["cpus"] >= 1 and len(data["load_before"]) == 3 and len(data["load_after"]) == 3
+    for stage in ("decode", "kalman", "barriers", "thrust_qp", "torque_qp", "encode", "total", "compute",
+                  "certify", "core_tick", "core_nominal"):
+        s = data["stages"][stage]
+        assert s["n"] > 0 and 0 < s["median_us"] <= s["p99_us"] <= s["max_us"]
+    relays = {(r["relay"], r["rate_hz"]) for r in data["latency"]}
+    assert relays == {(k, r) for k in ("raw", "pymavlink", "companion") for r in (250.0, 1000.0)}
+    for r in data["latency"] + data["sweep"]["runs"]:
+        assert r["sent"] > 0 and r["answered"] + r["lost"] == r["sent"]
+        assert r["answered"] == 0 or math.isfinite(r["p50_us"])
+    assert all(v > 0 for v in data["physics_rtf"].values())
+    for name in ("thrust_qp", "torque_qp"):
+        ex = data["osqp"][name]["exact"]
+        assert ex["max_violation"] < 1e-9       # the exact solver is exact on the flight's own QPs
+        assert data["osqp"][name]["osqp_default"]["n"] == data["osqp"][name]["instances"]
