@@ -26,14 +26,14 @@ import tomllib
 from pathlib import Path
 
 from mavlink_msgs.attitude import rotmat_to_euler
-from mavlink_msgs.dialect import COMP_ONBOARD_COMPUTER
+from mavlink_msgs.dialect import COMP_ONBOARD_COMPUTER, mavlink
 from mavlink_msgs.link import Link, wait_any
 from mavlink_msgs.profile import ProfileError, _num, check_keys
 from mavlink_msgs.scenario import _barrier
 from mavlink_msgs.tlog import TlogWriter
 
 from .config import KIND_CODES, BarrierSet
-from .core import BYPASS_SETPOINTS, GROUND, VEHICLE, CompanionCore, CoreConfig
+from .core import BYPASS_SETPOINTS, GROUND, STATUSTEXT_MIN_GAP, VEHICLE, CompanionCore, CoreConfig
 
 DEFAULT_VEHICLE = "udpout:127.0.0.1:14560"     # the bundled plant's default (udpin:127.0.0.1:14560)
 DEFAULT_COMMANDER = "udpout:127.0.0.1:14540"   # like PX4 SITL: MAVSDK listens on 14540
@@ -78,13 +78,15 @@ class CompanionProcess:
         self.encoder = self.vehicle.encoder        # one sequence for all our own messages
         self.log = log
         self._next_report = 0.0
+        self._bad_said = {"bad_data": 0, "truncated": 0}
+        self._next_bad_say = 0.0
         self.running = True
 
     def dispatch(self, outs) -> None:
         for o in outs:
             if o.msg is not None:
                 self.encoder.srcSystem = self.core.system_id
-                data = o.msg.pack(self.encoder)
+                data = self.vehicle.encode(o.msg)       # advances our one sequence number
             else:
                 data = o.raw
             if self.tlog and o.msg is not None:
@@ -110,6 +112,7 @@ class CompanionProcess:
                     tlog.write(r.raw)
                 self.dispatch(self.core.from_ground(r.msg, r.raw, now))
         self.dispatch(self.core.tick(time.monotonic()))
+        self._say_bad_input(now)
         if self.core.new_records:
             if self.records:
                 for rec, hold, state in self.core.new_records:
@@ -118,6 +121,18 @@ class CompanionProcess:
         if now >= self._next_report:
             self._next_report = now + REPORT_PERIOD
             self.report()
+
+    def _say_bad_input(self, now: float) -> None:
+        """Malformed input (garbage, CRC errors, truncated frames) never reaches the core: say so on
+        the ground when it grows, at most once a second."""
+        if now < self._next_bad_say:
+            return
+        b = self.bad_input()
+        if b != self._bad_said:
+            self._bad_said = b
+            self._next_bad_say = now + STATUSTEXT_MIN_GAP
+            self.dispatch(self.core._say(mavlink.MAV_SEVERITY_WARNING,
+                                         f"input: bad data {b['bad_data']}, truncated {b['truncated']}"))
 
     def bad_input(self) -> dict[str, int]:
         links = [self.vehicle, *self.ground]
