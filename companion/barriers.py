@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Sequence
 
 from mavlink_msgs.profile import RELATIVE_DEGREE
@@ -177,6 +178,9 @@ def _tilt_jet(state: VehicleState, model: Model) -> Jet:
 # A series of order δ is (c, g): c = (c_0, …, c_δ) constants, g = ∂c_δ/∂u.  Only c_δ depends on u.
 
 
+_FACT = tuple(math.factorial(k) for k in range(16))
+
+
 def _series(jet: Jet) -> tuple[list[float], tuple[float, ...]]:
     """Taylor coefficients c_k = s^(k)/k! (the k! matters: products of series are Cauchy products)."""
     d = jet.degree
@@ -186,18 +190,41 @@ def _series(jet: Jet) -> tuple[list[float], tuple[float, ...]]:
     return c, tuple(x / f for x in jet.gain)
 
 
+@lru_cache(maxsize=None)
+def _product_code(n: int, square: bool):
+    """Straight-line code of the Cauchy product of two series of n coefficients truncated at order n − 1
+    (a square: each cross term once, doubled).  Generated once per length, so every degree shares the one
+    code path of :func:`_mul` without its loop overhead (this runs ~20 times per control step)."""
+    xs = [f"x{i}" for i in range(n)]
+    ys = xs if square else [f"y{i}" for i in range(n)]
+    terms = []
+    for k in range(n):
+        if square:
+            cross = [f"x{i} * x{k - i}" for i in range((k + 1) // 2)]
+            t = f"2.0 * ({' + '.join(cross)})" if cross else ""
+            if k % 2 == 0:
+                t = f"{t} + x{k // 2} * x{k // 2}" if t else f"x{k // 2} * x{k // 2}"
+        else:
+            t = " + ".join(f"x{i} * y{k - i}" for i in range(k + 1))
+        terms.append(t)
+    args = "xc" if square else "xc, yc"
+    unpack = f"    {', '.join(xs)}, = xc\n" + ("" if square else f"    {', '.join(ys)}, = yc\n")
+    src = f"def f({args}):\n{unpack}    return [{', '.join(terms)}]\n"
+    ns: dict = {}
+    exec(src, ns)
+    return ns["f"]
+
+
 def _mul(x: tuple[list[float], tuple[float, ...]], y: tuple[list[float], tuple[float, ...]]):
     """Cauchy product truncated at order δ.  Its order-δ coefficient Σ_i x_i y_{δ−i} depends on u only
     through x_0·y_δ and x_δ·y_0 (δ ≥ 1), so the result is again affine in u with gain x_0 g_y + y_0 g_x."""
     xc, xg = x
     yc, yg = y
-    n = len(xc)
-    c = [0.0] * n
-    for i, xi in enumerate(xc):
-        for j in range(n - i):
-            c[i + j] += xi * yc[j]
-    g = tuple(xc[0] * b + yc[0] * a for a, b in zip(xg, yg))
-    return c, g
+    if xc is yc and xg is yg:                 # a square (the power's repeated squaring)
+        x0 = 2.0 * xc[0]
+        return _product_code(len(xc), True)(xc), tuple(x0 * a for a in xg)
+    x0, y0 = xc[0], yc[0]
+    return _product_code(len(xc), False)(xc, yc), tuple(x0 * b + y0 * a for a, b in zip(xg, yg))
 
 
 def _pow(x, r: int):
@@ -219,22 +246,28 @@ def rectellipse_jet(jets: Sequence[Jet], centers: Sequence[float], limits: Seque
     if not jets or not (len(jets) == len(centers) == len(limits)):
         raise ValueError("rectellipse: need as many centres and limits as signals (at least one)")
     _check_r(r)
-    d = jets[0].degree
+    d = len(jets[0].derivs)
     m = len(jets[0].gain)
-    if any(j.degree != d or len(j.gain) != m for j in jets):
-        raise ValueError("rectellipse: every signal's jet must have the same degree and input dimension")
-    total = [0.0] * (d + 1)
-    tgain = [0.0] * m
+    for j in jets:
+        if len(j.derivs) != d or len(j.gain) != m:
+            raise ValueError("rectellipse: every signal's jet must have the same degree and input dimension")
+    fact = _FACT if d < len(_FACT) else tuple(math.factorial(k) for k in range(d + 1))
+    total = tgain = None
     for jet, c, p in zip(jets, centers, limits):
-        sc, sg = _series(jet)
-        w = ([(sc[0] - c) / p] + [v / p for v in sc[1:]], tuple(g / p for g in sg))   # w = (s − c)/p
+        dv = jet.derivs
+        # w = (s − c)/p as a series: c_k = s^(k)/k!, then shifted and scaled
+        w = ([(dv[0] - c) / p] + [(dv[k] / fact[k]) / p for k in range(1, d)] + [(jet.drift / fact[d]) / p],
+             tuple((g / fact[d]) / p for g in jet.gain))
         wc, wg = _pow(w, r)
-        total = [t + v for t, v in zip(total, wc)]
-        tgain = [t + g for t, g in zip(tgain, wg)]
-    hc = [1.0 - total[0]] + [-v for v in total[1:]]
-    derivs = tuple(math.factorial(k) * hc[k] for k in range(d))
-    f = math.factorial(d)
-    return Jet(derivs, f * hc[d], tuple(-f * g for g in tgain))
+        if total is None:
+            total, tgain = wc, wg
+        else:
+            total = [t + v for t, v in zip(total, wc)]
+            tgain = [t + g for t, g in zip(tgain, wg)]
+    f = fact[d]
+    derivs = (1.0 - total[0],) + tuple(fact[k] * -total[k] for k in range(1, d))
+    hd = -total[d]
+    return Jet(derivs, f * hd, tuple(-f * g for g in tgain))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -277,6 +310,23 @@ def _check_state(state: VehicleState) -> None:
 
 
 def _check_model(model: Model) -> None:
+    try:
+        if model in _MODELS_OK:            # a Model is frozen: checked once (this runs every control step)
+            return
+    except TypeError:                      # unhashable fields: not a valid model anyway
+        pass
+    _check_model_fields(model)
+    try:
+        if len(_MODELS_OK) < 64:
+            _MODELS_OK.add(model)
+    except TypeError:
+        pass
+
+
+_MODELS_OK: set = set()
+
+
+def _check_model_fields(model: Model) -> None:
     _check_finite("model", (model.mass, model.gravity, *model.inertia))
     if not (model.mass > 0 and len(model.inertia) == 3 and all(i > 0 for i in model.inertia)):
         raise ValueError(f"model: mass and inertia must be > 0, got mass={model.mass!r}, inertia={model.inertia!r}")
@@ -288,6 +338,20 @@ def _check_r(r) -> None:
 
 
 def _check_config(cfg: BarrierConfig) -> tuple[str, tuple[int, ...]]:
+    # Fast path (every control step, on limits tightened by the estimation margin): plain finite floats of
+    # the right count, limits > 0, an even r; anything else takes the full check below, which names it.
+    spec = KINDS.get(cfg.kind)
+    if spec is not None and cfg.kind != "tilt":
+        c, l, r = cfg.center, cfg.limit, cfg.r
+        n = BARRIER_STATES[cfg.kind]
+        if (len(c) == n and len(l) == n and type(r) is int and r >= 2 and not r % 2
+                and all(type(v) is float for v in c) and all(type(v) is float and v > 0.0 for v in l)
+                and math.isfinite(math.fsum(c) + math.fsum(l))):
+            return spec
+    return _check_config_full(cfg)
+
+
+def _check_config_full(cfg: BarrierConfig) -> tuple[str, tuple[int, ...]]:
     if cfg.kind not in KINDS:
         raise ValueError(f"barrier kind {cfg.kind!r} unknown; expected one of {sorted(KINDS)}")
     n = BARRIER_STATES[cfg.kind]
@@ -349,7 +413,36 @@ def barrier_value(cfg: BarrierConfig, state: VehicleState) -> float:
 
 
 def _check_poles(poles) -> tuple[float, ...]:
-    poles = tuple(poles)
+    return _pole_data(tuple(poles))[0]
+
+
+def _pole_data(poles: tuple) -> tuple[tuple[float, ...], tuple[float, ...], tuple[tuple[float, ...], ...]]:
+    """(poles as floats, ECBF gains, chain coefficients) — validated and computed once per pole tuple."""
+    try:
+        return _POLE_CACHE[poles]
+    except KeyError:
+        pass
+    except TypeError:                      # unhashable entries: let the check below say what is wrong
+        return _pole_data_uncached(poles)
+    out = _pole_data_uncached(poles)
+    if len(_POLE_CACHE) < 256:
+        _POLE_CACHE[poles] = out
+    return out
+
+
+_POLE_CACHE: dict = {}
+
+
+def _pole_data_uncached(poles: tuple):
+    p = _check_poles_uncached(poles)
+    coeffs, c = [], [1.0]              # h_i = Σ_j c[j] h^(j), c = coefficients of Π_{k ≤ i}(s + λ_k)
+    for lam in p:
+        coeffs.append(tuple(c))
+        c = _times_s_plus(c, lam)
+    return p, tuple(c[:-1]), tuple(coeffs)
+
+
+def _check_poles_uncached(poles: tuple) -> tuple[float, ...]:
     if not poles:
         raise ValueError("ECBF: need at least one pole")
     _check_finite("ECBF poles", poles)
@@ -360,7 +453,7 @@ def _check_poles(poles) -> tuple[float, ...]:
 
 def ecbf_gains(poles: Sequence[float]) -> tuple[float, ...]:
     """K = (k0, …, k_{δ−1}) with s^δ + k_{δ−1}s^{δ−1} + … + k0 = Π(s + λ_i) (pole placement, paper Def. 2)."""
-    return _gains(_check_poles(poles))
+    return _pole_data(tuple(poles))[1]
 
 
 def _times_s_plus(c: list[float], lam: float) -> list[float]:
@@ -407,19 +500,15 @@ def ecbf_chain(derivs: Sequence[float], poles: Sequence[float]) -> tuple[float, 
     h_i = Π_{k ≤ i}(d/dt + λ_k) h involves h^(0..i) only, so h_0..h_{δ−1} are input-free; h_δ is the ECBF
     constraint a·u + b.  Forward invariance (paper Def. 2) holds on {h_i ≥ 0 for every i < δ}.
     """
-    poles = _check_poles(poles)
+    poles, _, coeffs = _pole_data(tuple(poles))
     if len(poles) != len(derivs):
         raise ValueError(f"ECBF chain: {len(poles)} poles for relative degree {len(derivs)}")
-    return _chain(tuple(derivs), poles)
+    return _chain(tuple(derivs), coeffs)
 
 
-def _chain(derivs: tuple[float, ...], poles: tuple[float, ...]) -> tuple[float, ...]:
-    c = [1.0]                       # h_i = Σ_j c[j] h^(j), c = coefficients of Π_{k ≤ i}(s + λ_k)
-    out = []
-    for lam in poles:
-        out.append(sum(cj * dj for cj, dj in zip(c, derivs)))
-        c = _times_s_plus(c, lam)
-    return tuple(out)
+def _chain(derivs: tuple[float, ...], coeffs: tuple[tuple[float, ...], ...]) -> tuple[float, ...]:
+    """h_i = Σ_j c_ij h^(j) with c_i the coefficients of Π_{k ≤ i}(s + λ_k) (see _pole_data)."""
+    return tuple(sum(cj * dj for cj, dj in zip(c, derivs)) for c in coeffs)
 
 
 @dataclass(frozen=True, slots=True)
@@ -475,10 +564,9 @@ def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state:
         poles = cfg.poles if poles is None else poles
         if poles is None:
             raise ValueError(f"{cfg.kind}: no ECBF poles given (and none in the barrier's configuration)")
-        poles = _check_poles(poles)
+        poles, gains, coeffs = _pole_data(poles if type(poles) is tuple else tuple(poles))
         if len(poles) != delta:
             raise ValueError(f"{cfg.kind}: relative degree {delta} needs {delta} ECBF poles, got {len(poles)}")
-        gains = _gains(poles)
-        chain = _chain(jet.derivs, poles)
+        chain = _chain(jet.derivs, coeffs)
     b = jet.drift + sum(k * d for k, d in zip(gains, jet.derivs))
     return Constraint(cfg.kind, jet.gain, b, jet.derivs[0], jet.derivs, chain, jet.drift, gains)
