@@ -88,6 +88,8 @@ class QPResult:
 # Rows: internal normalised form (ã, b̃, index) with ‖ã‖ = 1.
 
 def _tol(b: float, u) -> float:
+    if len(u) == 2:                      # the torque QP (the hot path): no generator
+        return REL_TOL * (1.0 + abs(b) + (abs(u[0]) + abs(u[1])))
     return REL_TOL * (1.0 + abs(b) + sum(abs(x) for x in u))
 
 
@@ -95,13 +97,14 @@ def _normalise(constraints, n):
     """Split into normalised rows and degenerate rows; validate shapes and finiteness."""
     rows, degenerate = [], []
     for k, c in enumerate(constraints):
-        a = tuple(float(x) for x in c.a)
+        a = tuple(map(float, c.a))
         b = float(c.b)
         if len(a) != n:
             raise ValueError(f"constraint {k} ({c.name!r}): a has {len(a)} entries, u has {n}")
-        if not (all(math.isfinite(x) for x in a) and math.isfinite(b)):
+        # fast path: a sum of finite floats is finite unless it overflows (then the slow check decides)
+        if not math.isfinite(math.fsum(a) + b) and not (all(math.isfinite(x) for x in a) and math.isfinite(b)):
             raise ValueError(f"constraint {k} ({c.name!r}): non-finite data a={a}, b={b}")
-        na = math.sqrt(sum(x * x for x in a))
+        na = math.sqrt(a[0] * a[0] + a[1] * a[1]) if n == 2 else math.sqrt(sum(x * x for x in a))
         if na <= DEGENERATE * abs(b) or na == 0.0:
             degenerate.append((k, b))
         else:
@@ -111,6 +114,8 @@ def _normalise(constraints, n):
 
 def _satisfied(row, u) -> bool:
     a, b, _ = row
+    if len(u) == 2:
+        return a[0] * u[0] + a[1] * u[1] + b >= -REL_TOL * (1.0 + abs(b) + (abs(u[0]) + abs(u[1])))
     return sum(ai * ui for ai, ui in zip(a, u)) + b >= -_tol(b, u)
 
 
@@ -316,18 +321,17 @@ def solve_projection(u_nom, constraints, *, backend: str = "exact", safe_default
 def _solve_exact(u0, cons, safe_default):
     n = len(u0)
     rows, degenerate = _normalise(cons, n)
-    bad = {k for k, b in degenerate if b < -REL_TOL * (1.0 + abs(b))}   # never satisfiable
+    bad = {k for k, b in degenerate if b < -REL_TOL * (1.0 + abs(b))} if degenerate else set()  # never satisfiable
+    if not bad:                                      # the usual case: feasible, no policy needed
+        sol = _project(u0, rows)
+        if sol is not None:
+            return dict(u=sol[0], status="optimal", mu=sol[1], cand=sol[2], relaxed=(), margins=())
     hard_bad = [k for k in bad if cons[k].priority <= 0]
     by_class: dict[int, list] = {}
     for r in rows:
         by_class.setdefault(max(cons[r[2]].priority, 0), []).append(r)
     hard = by_class.pop(0, [])
     classes = sorted(by_class)                       # most important first
-
-    if not bad:
-        sol = _project(u0, rows)
-        if sol is not None:
-            return dict(u=sol[0], status="optimal", mu=sol[1], cand=sol[2], relaxed=(), margins=())
 
     scale = 1.0 + max([abs(x) for x in u0] + [abs(b) for _, b, _ in rows])
     t_hard = _least_margin([], hard, n, scale) if hard else 0.0
@@ -405,10 +409,16 @@ def _finish(res, u0, cons, dt) -> QPResult:
     # (Not when the hard rows contradict each other: then no point meets them all.)
     u = tuple(res["u"]) if res["status"] == "infeasible_inputs" else _clip_to_hard_bounds(res["u"], cons)
     slack, active = [], []
+    two = len(u) == 2
     for k, c in enumerate(cons):
-        g = sum(a * x for a, x in zip(c.a, u)) + c.b
+        ca = c.a
+        if two:                                      # the torque QP: no generators
+            g = ca[0] * u[0] + ca[1] * u[1] + c.b
+            na = math.sqrt(ca[0] * ca[0] + ca[1] * ca[1])
+        else:
+            g = sum(a * x for a, x in zip(ca, u)) + c.b
+            na = math.sqrt(sum(a * a for a in ca))
         slack.append(max(0.0, -g))
-        na = math.sqrt(sum(a * a for a in c.a))
         # binding: |ã·u + b̃| within the feasibility tolerance (OSQP: within its 1e-10 eps, so 1e-9)
         tol = 1e-9 if res.get("backend") == "osqp" else _tol(c.b / na, u) if na > 0 else 0.0
         if na > 0 and abs(g) / na <= tol:
