@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 from mavlink_msgs.profile import Profile
+from mavlink_msgs.scenario import BarrierConfig
 
 from . import qp
 from .actuation import torque_input_constraints
@@ -86,7 +87,11 @@ def _tightened(b, margins):
     m = margins.get(b.cfg.kind) if margins else None
     if not m:
         return b.cfg
-    return replace(b.cfg, limit=tuple(max(p - mi, 0.5 * p) for p, mi in zip(b.cfg.limit, m)))
+    c = b.cfg
+    # (the constructor, not dataclasses.replace: this runs for every barrier every step, and replace
+    # costs several µs; BarrierConfig's fields are kind, center, limit, r, poles, enabled)
+    return BarrierConfig(c.kind, c.center, tuple([max(p - mi, 0.5 * p) for p, mi in zip(c.limit, m)]), c.r,
+                         c.poles, c.enabled)
 
 
 def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, profile: Profile,
