@@ -150,9 +150,8 @@ def record_flight(steps: int, progress=None) -> Flight:
     return fl
 
 
-def _certify_stages(tk: Tick, profile, model, ns: dict) -> tuple:
+def _certify_stages(tk: Tick, profile, model, ns: dict, pc) -> tuple:
     """certify()'s steps, timed one by one (the same calls in the same order as safety_filter.certify)."""
-    pc = time.perf_counter_ns
     state, nominal, margins = tk.state, tk.nominal_cmd, tk.margins
     F_max = profile.actuator.thrust_max
     t0 = pc()
@@ -178,9 +177,12 @@ def _certify_stages(tk: Tick, profile, model, ns: dict) -> tuple:
     return ((F_nom,), cons, res_F), ((tau_nom[0], tau_nom[1]), cons_M, res_M)
 
 
-def bench_stages(fl: Flight, progress=None) -> tuple[dict, list]:
-    """Per-stage cost over every recorded tick; also returns QP instances for part 5."""
-    pc = time.perf_counter_ns
+def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple[dict, list]:
+    """Per-stage cost over every recorded tick; also returns QP instances for part 5.
+
+    ``clock``: wall (perf_counter_ns) or this thread's CPU time (thread_time_ns: what the stage costs
+    when the scheduler lets it run — the figure a loaded machine does not inflate by preemption)."""
+    pc = clock
     profile, scn = fl.profile, fl.scenario
     core0 = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
     model = core0.model
@@ -212,7 +214,7 @@ def bench_stages(fl: Flight, progress=None) -> tuple[dict, list]:
         ns["kalman"].append(t1 - t0)
         if tk.sent is not None:
             est.command_sent(*tk.sent)
-        inst = _certify_stages(tk, profile, model, ns)
+        inst = _certify_stages(tk, profile, model, ns, pc)
         if i % max(1, n // 500) == 0:
             qps.append(inst)
         t0 = pc()
@@ -550,16 +552,21 @@ def run(args) -> dict:
         _log(f"\r  recorded {n} ticks of {SCENARIO} in {time.perf_counter() - t0:.1f} s" + " " * 20)
     qps = []
     if parts & {"stages", "osqp"}:
-        stages, qps = bench_stages(fl, progress=lambda f: _log(f"\r  per-stage replay: {f * 100:5.1f} %", end=""))
+        stages, qps = bench_stages(fl, progress=lambda f: _log(f"\r  per-stage replay (wall clock): {f * 100:5.1f} %", end=""))
         _log("")
         if "stages" in parts:
+            cpu, _ = bench_stages(fl, clock=time.thread_time_ns,
+                                  progress=lambda f: _log(f"\r  per-stage replay (CPU time): {f * 100:5.1f} %", end=""))
+            _log("")
             out["stages"] = stages
-            print(f"\n1. one control step, {stages['kalman']['n']} ticks of a noisy {SCENARIO} flight (µs)")
-            print(f"   {'stage':70s} {'median':>8s} {'p99':>8s}")
+            out["stages_cpu_time"] = cpu
+            print(f"\n1. one control step, {stages['kalman']['n']} ticks of a noisy {SCENARIO} flight (µs; wall clock, "
+                  f"and this thread's CPU time, which preemption on a loaded machine does not inflate)")
+            print(f"   {'stage':70s} {'median':>8s} {'p99':>8s} {'CPU med':>8s} {'CPU p99':>8s}")
             for key, label in STAGE_ROWS:
                 if key in stages:
-                    s = stages[key]
-                    print(f"   {label:70s} {s['median_us']:8.1f} {s['p99_us']:8.1f}")
+                    s, c = stages[key], cpu[key]
+                    print(f"   {label:70s} {s['median_us']:8.1f} {s['p99_us']:8.1f} {c['median_us']:8.1f} {c['p99_us']:8.1f}")
     if "latency" in parts:
         out["latency"] = []
         print(f"\n2. latency added over loopback, command -> vehicle (µs), {args.seconds:g} s per run")
