@@ -75,6 +75,7 @@ def cmd_run(args) -> int:
         profile_name = args.profile or "paper"
     if args.lockstep_wait is not None:
         cfg.lockstep_wait = args.lockstep_wait
+    cfg.set_guid_options = args.set_guid_options
     profile = load_profile(profile_name)
     core = process.make_core(profile, cfg, barrier_cfgs, noise_scale=args.noise_scale)
     gcs = args.gcs if args.gcs is not None else [process.DEFAULT_GCS]
@@ -212,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--profile", help="vehicle profile name or TOML (default: the scenario's, else paper)")
     r.add_argument("--lockstep-wait", type=float, help="s to wait for each tick's nominal (plant in lockstep)")
     r.add_argument("--noise-scale", type=float, default=1.0, help="scale on the profile's noise for the Kalman filter")
+    r.add_argument("--set-guid-options", action="store_true",
+                   help="ArduPilot: set GUID_OPTIONS bit 3 (thrust as throttle) instead of only checking it")
     r.add_argument("--tlog", help="write every frame received and sent (both directions) to this .tlog")
     r.add_argument("--records", help="write one CSV row per safe command (barrier h, margins, intervention, solve time)")
     r.add_argument("--quiet", action="store_true", help="no periodic counters on stderr")

@@ -46,6 +46,7 @@ NAMED_VALUE_PERIOD = 0.25    # s: barrier h at 4 Hz ("a few Hz")
 HEARTBEAT_PERIOD = 1.0
 INTERVENE_QUIET = 0.5        # s without intervening before "stopped intervening" is said
 STATUSTEXT_MIN_GAP = 1.0     # s between repeats of one kind of complaint
+HOLD_LATCH_SPEED = 0.3       # m/s: below it the braking hold latches its hold point
 
 
 @dataclass
@@ -80,6 +81,7 @@ class CoreConfig:
     lockstep_wait: float = 0.0       # s of wall time to wait for a tick's nominal (0: not lockstep)
     allow: tuple[str, ...] = ()      # bypass setpoints let through (names from BYPASS_SETPOINTS)
     est_k: float = EST_K_DEFAULT     # barriers enforced k·σ of the estimate inside their limits (QS_EST_K)
+    set_guid_options: bool = False   # ArduPilot: set GUID_OPTIONS bit 3 ourselves instead of only checking it
 
 
 class CompanionCore:
@@ -94,6 +96,12 @@ class CompanionCore:
         self.counters = CoreCounters()
         self.system_id = 1                    # learnt from the autopilot's HEARTBEAT
         self.autopilot: int | None = None
+        # Vehicle dialect, from the autopilot's HEARTBEAT: "px4" | "ardupilot" | "generic".  ArduCopter
+        # reads SET_ATTITUDE_TARGET.thrust as a climb-rate demand unless GUID_OPTIONS bit 3 makes it
+        # throttle; the barriers need throttle, so until that is confirmed no setpoint is made safe.
+        self.dialect: str | None = None
+        self.thrust_ok: bool | None = None     # None: not known yet (ArduPilot: GUID_OPTIONS pending)
+        self._next_guid_query = 0.0
         self.engaged = False                  # a commander has sent nominals: we command the vehicle
         self.hold: str | None = None          # None | "commander" | "telemetry"
         self._hold_ref: tuple | None = None   # (position, yaw) held by the braking hold
@@ -165,8 +173,12 @@ class CompanionCore:
         mtype = msg.get_type()
         if mtype == "HEARTBEAT" and msg.get_srcComponent() == COMP_AUTOPILOT:
             self.system_id = msg.get_srcSystem()
-            self.autopilot = msg.autopilot
+            if msg.autopilot != self.autopilot:
+                self.autopilot = msg.autopilot
+                out += self._on_dialect(now)
             return out
+        if mtype == "PARAM_VALUE" and self.dialect == "ardupilot" and param_id(msg) == "GUID_OPTIONS":
+            return out + self._on_guid_options(int(msg.param_value))
         if mtype == "ATTITUDE":
             t = msg.time_boot_ms / 1000.0
             if self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
@@ -186,6 +198,33 @@ class CompanionCore:
                     self._unpaired = 0
                     out += self._on_tick(t, now)
         return out
+
+    def _on_dialect(self, now: float) -> list[Out]:
+        if self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            self.dialect, self.thrust_ok = "ardupilot", None
+            self._next_guid_query = now
+            return self._say(mavlink.MAV_SEVERITY_INFO, "vehicle is ArduPilot (GUIDED): checking GUID_OPTIONS")
+        self.dialect = "px4" if self.autopilot == mavlink.MAV_AUTOPILOT_PX4 else "generic"
+        self.thrust_ok = True
+        name = "PX4 (OFFBOARD)" if self.dialect == "px4" else f"autopilot type {self.autopilot}"
+        return self._say(mavlink.MAV_SEVERITY_INFO, f"vehicle is {name}")
+
+    def _guid_query(self) -> Out:
+        return Out(VEHICLE, msg=mavlink.MAVLink_param_request_read_message(
+            self.system_id, COMP_AUTOPILOT, b"GUID_OPTIONS", -1))
+
+    def _on_guid_options(self, value: int) -> list[Out]:
+        if value & 8:
+            was = self.thrust_ok
+            self.thrust_ok = True
+            return [] if was else self._say(mavlink.MAV_SEVERITY_INFO, f"GUID_OPTIONS {value}: thrust is throttle")
+        self.thrust_ok = False
+        if self.cfg.set_guid_options:
+            return self._say(mavlink.MAV_SEVERITY_NOTICE, f"GUID_OPTIONS {value}: setting bit 3 (thrust as throttle)") + [
+                Out(VEHICLE, msg=mavlink.MAVLink_param_set_message(self.system_id, COMP_AUTOPILOT, b"GUID_OPTIONS",
+                                                                    float(value | 8), mavlink.MAV_PARAM_TYPE_INT32))]
+        return self._say(mavlink.MAV_SEVERITY_CRITICAL,
+                         f"GUID_OPTIONS {value} lacks bit 3: thrust would be a climb rate; set GUID_OPTIONS {value | 8}")
 
     def _on_tick(self, t: float, now: float) -> list[Out]:
         """A complete new state estimate: the safety loop runs at telemetry rate (design §5)."""
@@ -229,6 +268,10 @@ class CompanionCore:
             self._hold_ref = (state.pos, math.atan2(R[1][0], R[0][0]))
             out += self._say(mavlink.MAV_SEVERITY_WARNING,
                              f"commander silent > {self.cfg.cmd_timeout:g} s: braking hold")
+        # Brake first, then hold where the vehicle stopped (ArduCopter's BRAKE does the same): while
+        # it is still moving the hold point follows it, so the cascade only damps the velocity.
+        if math.sqrt(sum(v * v for v in state.vel)) > HOLD_LATCH_SPEED:
+            self._hold_ref = (state.pos, self._hold_ref[1])
         pos, yaw = self._hold_ref
         # A braking hold: the nominal cascade toward the hold point at zero velocity, then the
         # same barriers as any other command (the hold must stay inside the set too).
@@ -298,7 +341,10 @@ class CompanionCore:
             return self._say(mavlink.MAV_SEVERITY_WARNING,
                              f"refused SET_ATTITUDE_TARGET for system {msg.target_system}", key="target", now=now)
         sp = AttitudeTarget.from_msg(msg)
-        why = sp.validate()
+        why = sp.validate(all_or_no_rates=self.dialect == "ardupilot")
+        if why is None and self.thrust_ok is not True:
+            why = ("no vehicle HEARTBEAT yet" if self.dialect is None else
+                   "ArduPilot GUID_OPTIONS bit 3 not confirmed: thrust would be a climb-rate demand")
         if why is None and not sp.is_rates_thrust:
             why = f"type_mask {sp.type_mask}: only thrust + body rates (type_mask 128) can be made safe"
         if why is not None:
@@ -356,6 +402,9 @@ class CompanionCore:
     def tick(self, now: float) -> list[Out]:
         """Call often (every loop turn): heartbeats, barrier values, lockstep deadline, telemetry failsafe."""
         out: list[Out] = []
+        if self.dialect == "ardupilot" and not self.thrust_ok and now >= self._next_guid_query:
+            self._next_guid_query = now + 2.0
+            out.append(self._guid_query())
         if now >= self._next_hb:
             self._next_hb = now + HEARTBEAT_PERIOD
             hb = heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,

@@ -85,6 +85,9 @@ class CompanionProcess:
     def dispatch(self, outs) -> None:
         for o in outs:
             if o.msg is not None:
+                if o.msg.get_type() == "STATUSTEXT":      # the operator reads what the GCS reads
+                    self.log(f"[companion] {o.msg.text.decode(errors='replace') if isinstance(o.msg.text, bytes) else o.msg.text}",
+                             file=sys.stderr)
                 self.encoder.srcSystem = self.core.system_id
                 data = self.vehicle.encode(o.msg)       # advances our one sequence number
             else:
