@@ -534,7 +534,8 @@ def test_failsafes_commander_then_telemetry_with_the_plant(procs, rigs, scenario
     t_hold, text = first_text(cm, "commander silent", t_stop)
     LATENCIES["commander silent (STATUSTEXT)"] = t_hold - t_stop
     assert CMD_TMO - 0.05 <= t_hold - t_stop <= CMD_TMO + 0.01 + SLACK, (t_hold - t_stop, text)
-    assert first_text(rig.gcs, "commander silent", t_stop)
+    # The GCS gets the same STATUSTEXT (its socket may be read a turn later than the commander's).
+    assert rig.pump(1.0, until=lambda: first_text(rig.gcs, "commander silent", t_stop))
     rig.pump(4.0)                                          # the hold brakes
     # Resume: the next nominal ends the hold.
     rig.cmdr_mode = "tick"
