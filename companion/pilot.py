@@ -75,6 +75,12 @@ CUSTOM_FLAG = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 # Phases, in order.
 DISCOVER, ARMING, PRESTREAM, MODE, CONFIRM, FLYING, DONE, FAILED = (
     "discover", "arming", "prestream", "mode", "confirm", "flying", "done", "failed")
+# ArduPilot only (ArduCopter GUIDED, peers.md): thrust must be throttle, and attitude targets are
+# honoured only when flying, after a NAV_TAKEOFF; a setpoint during the takeoff would abort it.
+AP_OPTIONS, AP_MODE, AP_ARM, AP_TAKEOFF, AP_CLIMB = "guid_options", "ap_mode", "ap_arm", "takeoff", "climb"
+GUID_THROTTLE_BIT = 8                      # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET.thrust is throttle
+AIRBORNE_Z = -0.3                          # m (NED): below this the vehicle is taken as flying
+TAKEOFF_REACHED = 0.9                      # share of the takeoff altitude that counts as reached
 
 
 def enum_name(enum: str, value: int) -> str:
@@ -156,6 +162,8 @@ class Pilot:
         if clock not in ("offboard", "vehicle"):
             raise ValueError(f"clock must be 'offboard' or 'vehicle', got {clock!r}")
         self.t0_ms: int | None = 0 if clock == "vehicle" else None
+        self.guid_options: int | None = None   # ArduPilot's, as its PARAM_VALUE said
+        self._takeoff_alt = 0.0
         self.t = 0.0                      # scenario time of the last answered tick
         self._events = list(scenario.events)
         self.params: list[_ParamSet] = []
@@ -232,6 +240,8 @@ class Pilot:
                 self._telemetry(t, msg)
             elif t == "COMMAND_ACK":
                 self._ack(msg)
+            elif t == "PARAM_VALUE" and param_id(msg) == "GUID_OPTIONS":
+                self.guid_options = int(msg.param_value)
         elif t == "PARAM_VALUE" and src == (self.target_system, COMP_ONBOARD_COMPUTER):
             pid = param_id(msg)
             for p in self.params:
@@ -299,7 +309,8 @@ class Pilot:
             ms, confirmed = self._pending
             self._pending = None
             self._last_tick_wall = now
-            self._answer(ms, confirmed, now, out)
+            if self.px4 or self.phase in (FLYING, DONE):
+                self._answer(ms, confirmed, now, out)
         elif now - self._last_tick_wall > self.telemetry_timeout:
             self._fail(f"telemetry lost: no ATTITUDE + LOCAL_POSITION_NED tick from system "
                        f"{self.target_system} for {now - self._last_tick_wall:.1f} s")
@@ -335,6 +346,9 @@ class Pilot:
         return None
 
     def _sequence(self, now: float, out: list) -> None:
+        if not self.px4:
+            self._sequence_ardupilot(now, out)
+            return
         if self.phase == ARMING:
             if self._stream_start_ms is None:
                 return                          # a setpoint first (MAVSDK's offboard needs one)
@@ -402,6 +416,80 @@ class Pilot:
         return VehicleState(self._lpn[0] / 1000.0, (lpn.x, lpn.y, lpn.z), (lpn.vx, lpn.vy, lpn.vz),
                             euler_to_rotmat(att.roll, att.pitch, att.yaw),
                             (att.rollspeed, att.pitchspeed, att.yawspeed))
+
+    def _sequence_ardupilot(self, now: float, out: list) -> None:
+        """GUID_OPTIONS bit 3 (checked, set if missing) → GUIDED → arm → NAV_TAKEOFF → climb → fly."""
+        if self.phase == ARMING:                     # entered from DISCOVER
+            self.phase = AP_OPTIONS
+            self._guid_next, self._guid_tries = 0.0, 0
+        if self.phase == AP_OPTIONS:
+            if self.guid_options is not None and self.guid_options & GUID_THROTTLE_BIT:
+                self._note("info", f"GUID_OPTIONS {self.guid_options}: thrust is throttle")
+                self.phase = AP_MODE
+            elif now >= self._guid_next:
+                if self._guid_tries >= PARAM_TRIES:
+                    self._fail(f"GUID_OPTIONS not confirmed with bit 3 (got {self.guid_options}): ArduCopter would read "
+                               f"thrust as a climb rate; set GUID_OPTIONS {((self.guid_options or 0) | GUID_THROTTLE_BIT)}")
+                    return
+                value = float((self.guid_options or 0) | GUID_THROTTLE_BIT)
+                out.append(mavlink.MAVLink_param_set_message(self.target_system, AUTOPILOT_COMPONENT, b"GUID_OPTIONS",
+                                                             value, mavlink.MAV_PARAM_TYPE_INT32))
+                self._guid_tries += 1
+                self._guid_next = now + RETRY_S
+            if self.phase == AP_OPTIONS:
+                return
+        if self.phase == AP_MODE:
+            if self._cmd is None:
+                self._command("mode", mavlink.MAV_CMD_DO_SET_MODE, float(CUSTOM_FLAG), float(ARDUCOPTER_MODE_GUIDED))
+            res = self._run_command(now, out)
+            if res is None:
+                return
+            self.mode_result, self._cmd = (res if res >= 0 else None), None
+            if res != ACCEPTED:
+                self._fail(f"GUIDED refused: DO_SET_MODE COMMAND_ACK {result_name(res)}" if res >= 0
+                           else f"GUIDED: no COMMAND_ACK for DO_SET_MODE after {ARM_TRIES} tries")
+                return
+            self.phase = AP_ARM
+        if self.phase == AP_ARM:
+            if self._cmd is None:
+                self._command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            res = self._run_command(now, out)
+            if res is None:
+                return
+            self.arm_result, self._cmd = (res if res >= 0 else None), None
+            if res != ACCEPTED and not self.base_mode & ARMED_FLAG:
+                self._fail(f"arming refused: COMMAND_ACK {result_name(res)}" if res >= 0 else
+                           f"arming: no COMMAND_ACK after {ARM_TRIES} tries")
+                return
+            self._note("info", "armed in GUIDED")
+            z = self._lpn[1].z if self._lpn is not None else 0.0
+            self._takeoff_alt = max(1.0, -self.scn.reference.position(0.0)[2])
+            if z < AIRBORNE_Z:
+                self._note("info", f"already flying at {-z:.1f} m: no takeoff")
+                self._fly_now()
+                return
+            self.phase = AP_TAKEOFF
+        if self.phase == AP_TAKEOFF:
+            if self._cmd is None:
+                self._command("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self._takeoff_alt)
+            res = self._run_command(now, out)
+            if res is None:
+                return
+            self._cmd = None
+            if res != ACCEPTED:
+                self._fail(f"NAV_TAKEOFF refused: COMMAND_ACK {result_name(res)}" if res >= 0 else
+                           f"NAV_TAKEOFF: no COMMAND_ACK after {ARM_TRIES} tries")
+                return
+            self._note("info", f"taking off to {self._takeoff_alt:.1f} m")
+            self.phase = AP_CLIMB
+        if self.phase == AP_CLIMB and self._lpn is not None and \
+                -self._lpn[1].z >= TAKEOFF_REACHED * self._takeoff_alt:
+            self._note("info", f"takeoff reached {-self._lpn[1].z:.1f} m")
+            self._fly_now()
+
+    def _fly_now(self) -> None:
+        self._confirmed = True
+        self.phase = FLYING
 
     def _answer(self, ms: int, confirmed: bool, now: float, out: list) -> None:
         if ms == self._last_ms:

@@ -269,8 +269,39 @@ def make(scn="hover", **kw) -> Pilot:
     return Pilot(s, load_profile(s.profile), **kw)
 
 
-def test_core_sequence_px4_and_ardupilot_modes():
-    for ap, p2, p1_armed in ((mavlink.MAV_AUTOPILOT_PX4, 6, 129), (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 4, 1)):
+def test_core_sequence_ardupilot_guid_options_guided_arm_takeoff_then_fly():
+    """ArduCopter: thrust must be throttle (GUID_OPTIONS bit 3), GUIDED, arm, NAV_TAKEOFF, climb —
+    and no attitude target before it is flying (one during the takeoff would abort it)."""
+    v, p = Vehicle(), make()
+    out = drive(p, [v.heartbeat(mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, armed=False, custom_mode=5)], 0.0)
+    assert types(out) == ["HEARTBEAT", "PARAM_SET"] and out[1].param_value == 8.0 and out[1].target_component == 1
+    assert types(drive(p, v.tick(0, z=0.0), 0.1)) == []          # no setpoint on the ground
+    pv = v.msg(mavlink.MAVLink_param_value_message(b"GUID_OPTIONS", 8.0, mavlink.MAV_PARAM_TYPE_INT32, 1, 0))
+    out = drive(p, [pv] + v.tick(4, z=0.0), 0.2)
+    assert types(out) == ["COMMAND_LONG"] and (out[0].command, out[0].param1, out[0].param2) == (176, 1, 4)
+    out = drive(p, [v.ack(176, mavlink.MAV_RESULT_ACCEPTED)] + v.tick(8, z=0.0), 0.3)
+    assert types(out) == ["COMMAND_LONG"] and (out[0].command, out[0].param1) == (400, 1.0)
+    out = drive(p, [v.ack(400, mavlink.MAV_RESULT_ACCEPTED)] + v.tick(12, z=0.0), 0.4)
+    assert types(out) == ["COMMAND_LONG"] and out[0].command == 22 and out[0].param7 == 3.0   # hover at 3 m
+    out = drive(p, [v.ack(22, mavlink.MAV_RESULT_ACCEPTED)] + v.tick(16, z=-1.0), 0.5)
+    assert "SET_ATTITUDE_TARGET" not in types(out) and p.phase == pilot_mod.AP_CLIMB
+    out = drive(p, v.tick(20, z=-2.8), 0.6)
+    assert p.phase == pilot_mod.FLYING
+    out = drive(p, v.tick(24, z=-2.8), 0.7)
+    assert types(out) == ["SET_ATTITUDE_TARGET"] and p.t0_ms == 24
+
+
+def test_core_sequence_ardupilot_without_guid_options_bit_fails_clearly():
+    v, p = Vehicle(), make()
+    drive(p, [v.heartbeat(mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, armed=False, custom_mode=5)], 0.0)
+    pv = v.msg(mavlink.MAVLink_param_value_message(b"GUID_OPTIONS", 0.0, mavlink.MAV_PARAM_TYPE_INT32, 1, 0))
+    for k in range(10):
+        drive(p, [pv] + v.tick(4 * k, z=0.0), 0.6 * k)
+    assert p.finished and "climb rate" in p.failed and "GUID_OPTIONS 8" in p.failed
+
+
+def test_core_sequence_px4_modes():
+    for ap, p2, p1_armed in ((mavlink.MAV_AUTOPILOT_PX4, 6, 129),):
         v, p = Vehicle(), make()
         assert types(drive(p, [], 0.0)) == ["HEARTBEAT"]
         drive(p, [v.heartbeat(ap, armed=False, custom_mode=0)], 0.1)
