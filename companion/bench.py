@@ -91,7 +91,19 @@ class Tick:
 class Flight:
     profile: object
     scenario: object
+    heartbeat: bytes = b""      # the vehicle's HEARTBEAT (PX4): the core makes nothing safe before one
     ticks: list[Tick] = field(default_factory=list)
+
+
+def _vehicle_heartbeat(enc) -> bytes:
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                             mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
+                                             6 << 16, mavlink.MAV_STATE_ACTIVE, 3).pack(enc)
+
+
+def _feed_heartbeat(core, parser, hb: bytes) -> None:
+    for msg in parser.parse_buffer(hb) or []:
+        core.from_vehicle(msg, hb, 0.0)
 
 
 def record_flight(steps: int, progress=None) -> Flight:
@@ -105,7 +117,8 @@ def record_flight(steps: int, progress=None) -> Flight:
     parser = mavlink.MAVLink(None)
     F_max = profile.actuator.thrust_max
     events = list(scn.events)
-    fl = Flight(profile, scn)
+    fl = Flight(profile, scn, _vehicle_heartbeat(venc))
+    _feed_heartbeat(core, parser, fl.heartbeat)
     sent: list = []
     orig = core.estimator.command_sent
 
@@ -234,6 +247,7 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
     ns["compute"] = [sum(ns[k][i] for k in ("kalman", "barriers", "thrust_qp", "torque_qp")) for i in range(n)]
     # The whole core, fed the same (pre-decoded) messages: telemetry tick -> safe; nominal -> safe.
     core = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
+    _feed_heartbeat(core, parser, fl.heartbeat)
     dec = [([m for raw in tk.tlm for m in parser.parse_buffer(raw) or []], parser.parse_buffer(tk.nominal)[0])
            for tk in fl.ticks]
     ns["core_tick"], ns["core_nominal"] = [], []
@@ -372,7 +386,7 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
         tick_dt, cmd_dt = 1.0 / 250.0, 1.0 / rate_hz
         t_start = pc()
         t_measure, t_stop = t_start + warmup, t_start + warmup + seconds
-        next_tlm = next_cmd = t_start
+        next_tlm = next_cmd = next_hb = t_start
         ti, k = 0, 0
         sent_t: dict[int, float] = {}      # seq -> send time (measured commands only)
         pending: dict[int, int] = {}       # residue -> seq
@@ -387,6 +401,9 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
             if drain_until is not None and (now >= drain_until or not pending):
                 break
             if drain_until is None:
+                if now >= next_hb:                  # the vehicle's HEARTBEAT at 1 Hz, as the plant sends it
+                    vsock.sendto(fl.heartbeat, vpeer)
+                    next_hb += 1.0
                 while now >= next_tlm and ti < len(ticks):
                     for raw in ticks[ti].tlm:
                         vsock.sendto(raw, vpeer)
@@ -406,7 +423,7 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
                     k += 1
                     next_cmd += cmd_dt
                     now = pc()
-                timeout = max(0.0, min(next_tlm, next_cmd) - pc())
+                timeout = max(0.0, min(next_tlm, next_cmd, next_hb) - pc())
             else:
                 timeout = 0.01
             r, _, _ = select.select([vsock, gsock], [], [], timeout)
