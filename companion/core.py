@@ -47,6 +47,7 @@ HEARTBEAT_PERIOD = 1.0
 INTERVENE_QUIET = 0.5        # s without intervening before "stopped intervening" is said
 STATUSTEXT_MIN_GAP = 1.0     # s between repeats of one kind of complaint
 HOLD_LATCH_SPEED = 0.3       # m/s: below it the braking hold latches its hold point
+ARDUPILOT_STREAM_HZ = 100.0  # ATTITUDE and LOCAL_POSITION_NED rate asked of an ArduPilot vehicle
 
 
 @dataclass
@@ -203,7 +204,11 @@ class CompanionCore:
         if self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
             self.dialect, self.thrust_ok = "ardupilot", None
             self._next_guid_query = now
-            return self._say(mavlink.MAV_SEVERITY_INFO, "vehicle is ArduPilot (GUIDED): checking GUID_OPTIONS")
+            # ArduPilot streams little by default: ask for the state the safety loop runs on.
+            asks = [Out(VEHICLE, msg=mavlink.MAVLink_command_long_message(
+                self.system_id, COMP_AUTOPILOT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid),
+                1e6 / ARDUPILOT_STREAM_HZ, 0, 0, 0, 0, 0)) for mid in (30, 32)]   # ATTITUDE, LOCAL_POSITION_NED
+            return self._say(mavlink.MAV_SEVERITY_INFO, "vehicle is ArduPilot (GUIDED): checking GUID_OPTIONS") + asks
         self.dialect = "px4" if self.autopilot == mavlink.MAV_AUTOPILOT_PX4 else "generic"
         self.thrust_ok = True
         name = "PX4 (OFFBOARD)" if self.dialect == "px4" else f"autopilot type {self.autopilot}"

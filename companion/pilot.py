@@ -81,6 +81,7 @@ AP_OPTIONS, AP_MODE, AP_ARM, AP_TAKEOFF, AP_CLIMB = "guid_options", "ap_mode", "
 GUID_THROTTLE_BIT = 8                      # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET.thrust is throttle
 AIRBORNE_Z = -0.3                          # m (NED): below this the vehicle is taken as flying
 TAKEOFF_REACHED = 0.9                      # share of the takeoff altitude that counts as reached
+UNPAIRED_MAX_AGE_MS = 100                  # a LOCAL_POSITION_NED older than this pairs with no ATTITUDE
 
 
 def enum_name(enum: str, value: int) -> str:
@@ -163,6 +164,7 @@ class Pilot:
             raise ValueError(f"clock must be 'offboard' or 'vehicle', got {clock!r}")
         self.t0_ms: int | None = 0 if clock == "vehicle" else None
         self.guid_options: int | None = None   # ArduPilot's, as its PARAM_VALUE said
+        self._unpaired = 0
         self._takeoff_alt = 0.0
         self.t = 0.0                      # scenario time of the last answered tick
         self._events = list(scenario.events)
@@ -276,7 +278,16 @@ class Pilot:
         if old is not None and ms < old[0]:
             return                   # out of order: keep the newer
         setattr(self, slot, (ms, msg))
+        if kind == "ATTITUDE" and self._lpn is not None and self._lpn[0] != ms:
+            # Streams at their own rates and stamps (ArduPilot, PX4): after a few unpaired ATTITUDEs,
+            # each ATTITUDE with a recent LOCAL_POSITION_NED makes a tick, stamped as the ATTITUDE.
+            self._unpaired += 1
+            if self._unpaired > 3 and ms - self._lpn[0] <= UNPAIRED_MAX_AGE_MS and \
+                    (self._last_ms is None or ms > self._last_ms):
+                self._pending = (ms, self._confirmed)
+            return
         if self._att is not None and self._lpn is not None and self._att[0] == self._lpn[0]:
+            self._unpaired = 0
             # A new tick, or the plant's lockstep re-send of the one it waits for (answered again
             # once, on its LOCAL_POSITION_NED, which closes a tick's telemetry).
             if self._last_ms is None or ms > self._last_ms or (ms == self._last_ms and kind == "LOCAL_POSITION_NED"):
