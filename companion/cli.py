@@ -121,7 +121,8 @@ def cmd_fly(args) -> int:
     profile = load_profile(args.profile or scn.profile)
     p = pilot.Pilot(scn, profile, target_system=args.target_system, rate_hz=args.rate_hz,
                     duration=args.duration, connect_timeout=args.connect_timeout,
-                    telemetry_timeout=args.telemetry_timeout, now=time.monotonic(), clock=args.clock)
+                    telemetry_timeout=args.telemetry_timeout, now=time.monotonic(), clock=args.clock,
+                    arm_timeout=args.arm_timeout)
     try:
         link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
     except OSError as e:
@@ -197,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall s to wait for the autopilot's HEARTBEAT (default 10)")
     f.add_argument("--telemetry-timeout", type=_seconds, default=3.0,
                    help="wall s of silent telemetry before giving up (default 3)")
+    f.add_argument("--arm-timeout", type=_seconds, default=0.0,
+                   help="wall s to keep asking a vehicle that refuses to arm (ArduPilot before its EKF converged)")
     f.add_argument("--clock", choices=("offboard", "vehicle"), default="offboard",
                    help="scenario t = 0 at OFFBOARD confirmed (default) or at the vehicle's boot (t = time_boot_ms)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -119,6 +119,7 @@ class CompanionCore:
         self._last_intervention_t = -math.inf
         self._infeasible_episode = False
         self._said: dict[str, float] = {}
+        self.notes: list[str] = []            # every STATUSTEXT said, whole, for the shell's log; drained by it
         self._next_blind = 0.0
         self._last_answer: list[Out] = []
         self.last_record: FilterRecord | None = None
@@ -161,6 +162,7 @@ class CompanionCore:
             if now - self._said.get(key, -math.inf) < STATUSTEXT_MIN_GAP:
                 return []
             self._said[key] = now
+        self.notes.append(text)
         return [Out(GROUND, msg=m) for m in statustext(severity, "QS: " + text)]
 
     def _ours(self, msg) -> bool:

@@ -119,7 +119,7 @@ class Pilot:
     def __init__(self, scenario: Scenario, profile: Profile, *, target_system: int = 1,
                  rate_hz: float | None = None, duration: float | None = None,
                  connect_timeout: float = 10.0, telemetry_timeout: float = 3.0, now: float = 0.0,
-                 clock: str = "offboard"):
+                 clock: str = "offboard", arm_timeout: float = 0.0):
         self.scn = scenario
         self.profile = profile
         self.model = Model.from_profile(profile)
@@ -164,6 +164,7 @@ class Pilot:
             raise ValueError(f"clock must be 'offboard' or 'vehicle', got {clock!r}")
         self.t0_ms: int | None = 0 if clock == "vehicle" else None
         self.guid_options: int | None = None   # ArduPilot's, as its PARAM_VALUE said
+        self.arm_timeout = arm_timeout         # wall s during which a refused arming is asked again
         self._unpaired = 0
         self._takeoff_alt = 0.0
         self.t = 0.0                      # scenario time of the last answered tick
@@ -469,6 +470,13 @@ class Pilot:
                 return
             self.arm_result, self._cmd = (res if res >= 0 else None), None
             if res != ACCEPTED and not self.base_mode & ARMED_FLAG:
+                if now < self._start + self.arm_timeout:
+                    # ArduPilot refuses to arm until its EKF has converged (45–70 s after boot):
+                    # with an arm timeout, keep asking, as a person at a GCS would.
+                    self._command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+                    self._cmd.next_at = now + 1.0
+                    self._cmd.tries = 1
+                    return
                 self._fail(f"arming refused: COMMAND_ACK {result_name(res)}" if res >= 0 else
                            f"arming: no COMMAND_ACK after {ARM_TRIES} tries")
                 return

@@ -85,9 +85,6 @@ class CompanionProcess:
     def dispatch(self, outs) -> None:
         for o in outs:
             if o.msg is not None:
-                if o.msg.get_type() == "STATUSTEXT":      # the operator reads what the GCS reads
-                    self.log(f"[companion] {o.msg.text.decode(errors='replace') if isinstance(o.msg.text, bytes) else o.msg.text}",
-                             file=sys.stderr)
                 self.encoder.srcSystem = self.core.system_id
                 data = self.vehicle.encode(o.msg)       # advances our one sequence number
             else:
@@ -116,6 +113,9 @@ class CompanionProcess:
                 self.dispatch(self.core.from_ground(r.msg, r.raw, now))
         self.dispatch(self.core.tick(time.monotonic()))
         self._say_bad_input(now)
+        for text in self.core.notes:                 # the operator reads what the GCS reads
+            self.log(f"[companion] {text}", file=sys.stderr)
+        self.core.notes.clear()
         if self.core.new_records:
             if self.records:
                 for rec, hold, state in self.core.new_records:

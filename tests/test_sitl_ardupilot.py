@@ -1,0 +1,154 @@
+"""Opt-in: the companion in front of a real ArduCopter SITL (GUIDED), checked on SITL's own truth.
+
+Set ``ARDUPILOT_SITL`` to an ``arducopter`` SITL binary (and optionally ``ARDUPILOT_SITL_DEFAULTS``
+to a parameter file; by default ``Tools/autotest/default_params/copter.parm`` next to the build).
+CI has no SITL: there the test is skipped and says why.
+
+The stack: ``arducopter --model quad --speedup 5 --serial0 udpclient:…`` → ``safety-companion run
+--profile arducopter-sitl`` → ``safety-companion fly`` (ArduPilot sequence: GUID_OPTIONS bit 3,
+GUIDED, arm — retried until the EKF lets it —, NAV_TAKEOFF, then attitude targets).  The reference
+sweeps ±6 m north through a ±3 m lateral position barrier.  The truth is SITL's SIM_STATE (its
+simulator state, not the EKF), converted to NED around the vehicle's start on the ground.
+"""
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+SITL = os.environ.get("ARDUPILOT_SITL")
+pytestmark = [pytest.mark.sitl,
+              pytest.mark.skipif(not SITL, reason="ARDUPILOT_SITL is not set: point it at an arducopter SITL "
+                                                  "binary to fly the companion in front of ArduCopter (CI has none)")]
+
+LIMIT = 3.0            # m, lateral position barrier (x and y)
+# Tolerance on SITL's truth: the companion sees ArduPilot's EKF estimate (not the simulator state) and
+# models ArduCopter's rate controller as first order (profile arducopter-sitl), so its barrier holds on
+# the estimate to the centimetre and on the truth to the EKF's error plus that mismatch.  Measured
+# (ArduCopter V4.8.0-dev, speedup 5): 5 cm over the limit on SIM_STATE while the EKF said 2 cm.
+TOL = 0.15             # m
+EARTH_R = 6378137.0
+
+SCENARIO = """
+name = "sitl-lateral"
+description = "ArduCopter SITL: a ±6 m north sweep at 5 m altitude against a ±3 m lateral position barrier"
+profile = "arducopter-sitl"
+duration = 35.0
+noise = 0.0
+
+[initial]
+position = [0.0, 0.0, 0.0]
+
+[reference]
+amplitude = [6.0, 0.0, 0.0]
+omega = [0.25, 0.0, 0.0]
+offset = [0.0, 0.0, -5.0]
+yaw = 0.0
+
+[[barrier]]
+kind = "lateral_position"
+center = [0.0, 0.0]
+limit = [3.0, 3.0]
+
+[[barrier]]
+kind = "tilt"
+center = [0.0]
+limit = [0.5]
+"""
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def defaults_file() -> str | None:
+    env = os.environ.get("ARDUPILOT_SITL_DEFAULTS")
+    if env:
+        return env
+    root = Path(SITL).resolve().parents[3]        # build/sitl/bin/arducopter → the source tree
+    p = root / "Tools" / "autotest" / "default_params" / "copter.parm"
+    return str(p) if p.is_file() else None
+
+
+def ned(lat_e7: int, lon_e7: int, alt: float, origin) -> tuple[float, float, float]:
+    """Flat-earth NED around ``origin`` (lat_e7, lon_e7, alt): metres are plenty exact over 10 m."""
+    lat0, lon0, alt0 = origin
+    dn = math.radians((lat_e7 - lat0) * 1e-7) * EARTH_R
+    de = math.radians((lon_e7 - lon0) * 1e-7) * EARTH_R * math.cos(math.radians(lat0 * 1e-7))
+    return dn, de, -(alt - alt0)
+
+
+@pytest.fixture
+def stack(tmp_path):
+    procs = []
+    pv, pc, pg = free_port(), free_port(), free_port()
+    (tmp_path / "scenario.toml").write_text(SCENARIO)
+    sitl = [SITL, "--model", "quad", "--speedup", "5", "-I0", "-w", "--serial0", f"udpclient:127.0.0.1:{pv}"]
+    d = defaults_file()
+    if d:
+        sitl += ["--defaults", d]
+    logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("sitl", "companion", "fly")}
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{pg}", dialect="ardupilotmega", source_system=250,
+                                     source_component=1)
+    comp = [sys.executable, "-m", "companion", "run", "--vehicle", f"udpin:127.0.0.1:{pv}",
+            "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", f"udpout:127.0.0.1:{pg}",
+            "--scenario", str(tmp_path / "scenario.toml"), "--profile", "arducopter-sitl",
+            "--noise-scale", "0", "--tlog", str(tmp_path / "flight.tlog")]
+    try:
+        procs.append(subprocess.Popen(comp, stdout=logs["companion"], stderr=subprocess.STDOUT))
+        time.sleep(0.5)
+        procs.append(subprocess.Popen(sitl, cwd=tmp_path, stdout=logs["sitl"], stderr=subprocess.STDOUT))
+        yield tmp_path, gcs, pc, procs
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        gcs.close()
+
+
+def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_truth(stack):
+    tmp, gcs, pc, procs = stack
+    fly = subprocess.Popen([sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}",
+                            "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "120",
+                            "--connect-timeout", "60", "--telemetry-timeout", "10"],
+                           stdout=subprocess.PIPE, stderr=open(tmp / "fly.log", "w"), text=True)
+    procs.append(fly)
+    origin, truth, asked, texts = None, [], 0.0, []
+    deadline = time.monotonic() + 240
+    while fly.poll() is None and time.monotonic() < deadline:
+        if time.monotonic() > asked:                 # SIM_STATE at 50 Hz, asked through the companion
+            asked = time.monotonic() + 5.0
+            gcs.mav.command_long_send(1, 1, 511, 0, 108, 20000, 0, 0, 0, 0, 0)
+        m = gcs.recv_match(blocking=True, timeout=0.5)
+        if m is None:
+            continue
+        if m.get_type() == "STATUSTEXT":
+            texts.append(m.text)
+        if m.get_type() == "SIM_STATE":
+            lat, lon = getattr(m, "lat_int", 0) or int(m.lat), getattr(m, "lon_int", 0) or int(m.lon)
+            if origin is None:
+                origin = (lat, lon, m.alt)
+            truth.append(ned(lat, lon, m.alt, origin))
+    assert fly.poll() is not None, f"fly did not finish; its log:\n{(tmp / 'fly.log').read_text()[-2000:]}"
+    assert fly.returncode == 0, f"fly failed:\n{(tmp / 'fly.log').read_text()[-2000:]}"
+    flying = [p for p in truth if p[2] < -3.0]
+    assert len(flying) > 500, f"only {len(flying)} SIM_STATE samples airborne; STATUSTEXT: {texts[-10:]}"
+    xmax = max(abs(p[0]) for p in flying)
+    ymax = max(abs(p[1]) for p in flying)
+    print(f"\nSITL truth while airborne: max |x| {xmax:.3f} m, max |y| {ymax:.3f} m (limit {LIMIT} m), "
+          f"{len(flying)} SIM_STATE samples")
+    assert xmax > LIMIT - 0.5, "the reference should have pushed the vehicle to the limit"
+    assert xmax <= LIMIT + TOL and ymax <= LIMIT + TOL
