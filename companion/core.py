@@ -48,6 +48,7 @@ INTERVENE_QUIET = 0.5        # s without intervening before "stopped intervening
 STATUSTEXT_MIN_GAP = 1.0     # s between repeats of one kind of complaint
 HOLD_LATCH_SPEED = 0.3       # m/s: below it the braking hold latches its hold point
 ARDUPILOT_STREAM_HZ = 100.0  # ATTITUDE and LOCAL_POSITION_NED rate asked of an ArduPilot vehicle
+SIM_STATE_HZ = 50.0          # a SITL's SIM_STATE (the simulator's truth) for the tlog
 
 
 @dataclass
@@ -209,7 +210,9 @@ class CompanionCore:
             # ArduPilot streams little by default: ask for the state the safety loop runs on.
             asks = [Out(VEHICLE, msg=mavlink.MAVLink_command_long_message(
                 self.system_id, COMP_AUTOPILOT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid),
-                1e6 / ARDUPILOT_STREAM_HZ, 0, 0, 0, 0, 0)) for mid in (30, 32)]   # ATTITUDE, LOCAL_POSITION_NED
+                1e6 / hz, 0, 0, 0, 0, 0)) for mid, hz in ((30, ARDUPILOT_STREAM_HZ), (32, ARDUPILOT_STREAM_HZ),
+                                                             (108, SIM_STATE_HZ))]
+            # (ATTITUDE, LOCAL_POSITION_NED; and SIM_STATE, which only a SITL has: its truth, in our tlog.)
             return self._say(mavlink.MAV_SEVERITY_INFO, "vehicle is ArduPilot (GUIDED): checking GUID_OPTIONS") + asks
         self.dialect = "px4" if self.autopilot == mavlink.MAV_AUTOPILOT_PX4 else "generic"
         self.thrust_ok = True

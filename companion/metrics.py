@@ -73,7 +73,8 @@ def barrier_figures(scn: Scenario, profile, cols: dict[str, list[float]]) -> lis
     """
     bs = BarrierSet(profile, scn.barriers)
     events = list(scn.events)
-    kinds = [b.kind for b in scn.barriers if b.enabled]
+    # (The tilt barrier needs the attitude, which a tlog-only run may not have.)
+    kinds = [b.kind for b in scn.barriers if b.enabled and (b.kind != "tilt" or "qw" in cols)]
     figs = {k: BarrierFigures(k, True, [], -math.inf, math.inf, 0) for k in kinds}
     entered = {k: None for k in kinds}       # None: not yet evaluated in this stretch
     stretch_t0 = {k: cols["t"][0] if cols["t"] else 0.0 for k in kinds}

@@ -71,23 +71,45 @@ def read_records(path: Path) -> dict[str, list]:
     return {k: [r[k] for r in rows] for k in (rows[0].keys() if rows else [])}
 
 
-def telemetry_from_tlog(path: Path) -> dict[str, list[float]]:
-    """Vehicle telemetry (LOCAL_POSITION_NED + ATTITUDE ticks) as truth-like columns, from a tlog.
-    With an ArduPilot SITL, SIMSTATE would be the truth; here: what the vehicle reported."""
+EARTH_R = 6378137.0
+
+
+def telemetry_from_tlog(path: Path) -> tuple[dict[str, list[float]], str]:
+    """Truth-like columns from a tlog, and what they are.
+
+    An ArduPilot SITL's SIM_STATE (the simulator's state; the companion asks for it) is the truth:
+    NED by a flat-earth conversion around its first sample (the vehicle on the ground at the EKF
+    origin), timed by the newest vehicle time_boot_ms.  Without it, the vehicle's LOCAL_POSITION_NED."""
     from pymavlink import mavutil
     m = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-    cols = {k: [] for k in ("t", "x", "y", "z", "vx", "vy", "vz")}
-    seen = set()
+    keys = ("t", "x", "y", "z", "vx", "vy", "vz")
+    tel, sim = {k: [] for k in keys}, {k: [] for k in keys}
+    seen, origin, t_boot = set(), None, 0.0
     while True:
-        msg = m.recv_match(type="LOCAL_POSITION_NED")
+        msg = m.recv_match(type=["LOCAL_POSITION_NED", "SIM_STATE"])
         if msg is None:
             break
-        if msg.get_srcComponent() != 1 or msg.time_boot_ms in seen:
+        if msg.get_srcComponent() != 1:
             continue
-        seen.add(msg.time_boot_ms)
-        for k, v in zip(cols, (msg.time_boot_ms / 1000.0, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)):
-            cols[k].append(v)
-    return cols
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            t_boot = msg.time_boot_ms / 1000.0
+            if msg.time_boot_ms in seen:
+                continue
+            seen.add(msg.time_boot_ms)
+            row = (t_boot, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+            dest = tel
+        else:
+            lat, lon = getattr(msg, "lat_int", 0) or int(msg.lat), getattr(msg, "lon_int", 0) or int(msg.lon)
+            if origin is None:
+                origin = (lat, lon, msg.alt)
+            dn = math.radians((lat - origin[0]) * 1e-7) * EARTH_R
+            de = math.radians((lon - origin[1]) * 1e-7) * EARTH_R * math.cos(math.radians(origin[0] * 1e-7))
+            row, dest = (t_boot, dn, de, origin[2] - msg.alt, msg.vn, msg.ve, msg.vd), sim
+        for k, v in zip(keys, row):
+            dest[k].append(v)
+    if len(sim["t"]) > 10:
+        return sim, "SITL truth (SIM_STATE)"
+    return tel, "telemetry"
 
 
 def _ref_at(scn, t: float):
@@ -228,18 +250,21 @@ def summarize_run(run: Path) -> dict:
     truth = read_truth(run / "truth.csv") if (run / "truth.csv").exists() else None
     records = read_records(run / "records.csv") if (run / "records.csv").exists() else None
     missing = []
+    source = "truth"
     if truth is None:
-        missing.append("no truth log: barrier figures use the vehicle's telemetry, not the truth; "
-                       "Kalman error vs truth cannot be computed")
-    cols = truth or telemetry_from_tlog(run / "flight.tlog")
+        cols, source = telemetry_from_tlog(run / "flight.tlog")
+        missing.append("no truth CSV: Kalman error vs truth cannot be computed" + (
+            "; barrier figures use the vehicle's telemetry, not the truth" if source == "telemetry" else ""))
+    else:
+        cols = truth
     shifted = in_scenario_time(cols, t0)
-    figs = barrier_figures(scn, profile, shifted) if "qw" in cols else []
+    figs = barrier_figures(scn, profile, shifted)
     if "qw" not in cols:
-        missing.append("tilt and entry figures need the attitude truth")
+        missing.append("the tilt barrier's figures need the attitude truth")
     # Tracking from the pilot's t = 0 on (before it, the pre-roll holds r_d(0)).
     flown = {k: [v for v, t in zip(col, shifted["t"]) if t >= 0] for k, col in shifted.items()}
     errs = tracking_errors_inside(scn, profile, flown) if truth else []
-    s = {"scenario": scn.name, "source": "truth" if truth else "telemetry", "reference_t0": t0,
+    s = {"scenario": scn.name, "source": source, "reference_t0": t0,
          "barriers": [asdict(f) for f in figs],
          "tracking_rms_inside_m": rms(errs), "tracking_max_inside_m": max(errs) if errs else math.nan,
          "tracking_rows": len(errs), "missing": missing}
@@ -292,11 +317,11 @@ def report(run: Path) -> dict:
     profile = load_profile(scn.profile)
     truth = read_truth(run / "truth.csv") if (run / "truth.csv").exists() else None
     t0 = s["reference_t0"]
-    cols = in_scenario_time(truth or telemetry_from_tlog(run / "flight.tlog"), t0)
+    cols = in_scenario_time(truth if truth else telemetry_from_tlog(run / "flight.tlog")[0], t0)
     records = read_records(run / "records.csv") if (run / "records.csv").exists() else None
     if records:
         records["t"] = [float(x) - t0 for x in records["t"]]
-    src = "truth" if truth else "telemetry"
+    src = s["source"]
     draw_states(scn, profile, cols, run / "states.png", src)
     draw_barriers(scn, profile, cols, records, run / "barriers.png")
     if _layout(scn)[0] == ["x", "y", "z"]:

@@ -152,3 +152,20 @@ def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_tru
           f"{len(flying)} SIM_STATE samples")
     assert xmax > LIMIT - 0.5, "the reference should have pushed the vehicle to the limit"
     assert xmax <= LIMIT + TOL and ymax <= LIMIT + TOL
+    # `safety-companion report` on this flight's tlog (no truth CSV): it finds SITL's SIM_STATE.
+    import json
+    import re
+    for p in procs[:-1]:
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=10)
+    t0 = re.search(r"t=0 at vehicle ([0-9.]+) s", fly.stdout.read())
+    (tmp / "run.json").write_text(json.dumps({"reference_t0": float(t0.group(1)) if t0 else 0.0}))
+    rep = subprocess.run([sys.executable, "-m", "companion", "report", str(tmp)], capture_output=True, text=True,
+                         timeout=120)
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    summary = json.loads((tmp / "summary.json").read_text())
+    assert summary["source"] == "SITL truth (SIM_STATE)"
+    lp = next(b for b in summary["barriers"] if b["kind"] == "lateral_position") if summary["barriers"] else None
+    assert (tmp / "states.png").is_file() and "not computed" in rep.stdout
+    if lp is not None:
+        assert lp["max_excess"] <= TOL
