@@ -21,8 +21,10 @@ Prediction (an EKF): the mean is integrated on the nonlinear model — Ω in clo
 (Ω_cmd + δ/Kω + (Ω₀ − Ω_cmd − δ/Kω) e^{−Kω t}), η by the midpoint rule with the step's mean Ω,
 ṙ and r by Simpson's rule on the three stage attitudes — in sub-steps of at most ``MAX_STEP``;
 the covariance uses the Jacobian A at the start of the step, Φ = I + A dt + (A dt)²/2 and
-Q = Qc dt + (A Qc + Qc Aᵀ) dt²/2 + A Qc Aᵀ dt³/3 (white-noise PSDs Qc below).  The update is
-filterpy's ``KalmanFilter.update``; the two messages of one vehicle timestamp are fused in one
+Q = Qc dt + (A Qc + Qc Aᵀ) dt²/2 + A Qc Aᵀ dt³/3 (white-noise PSDs Qc below; cached per dt).  The
+update is filterpy's ``KalmanFilter.update`` (Joseph form) computed on the blocks H selects — H P is
+rows of P and H P Hᵀ a sub-block, S⁻¹ by Cholesky — on the KalmanFilter's own x and P (``_update``;
+tests check it against filterpy's); the two messages of one vehicle timestamp are fused in one
 12-row update (equivalent to two sequential ones, as their noises are independent, at half the
 cost).  A message waits (``pending``) until its partner with the same timestamp arrives, or until
 the estimate is read (``state()``/``ready``) or a later message comes.
@@ -72,8 +74,9 @@ estimate's boundary minus that error, i.e. ≈2.5σ of it.  Raising the process 
 not better (table above).  So the filter enforces each barrier k·σ of the estimate (from P) inside
 its limits (companion.safety_filter.estimation_margins, QS_EST_K, default 2): then the worst position
 overshoot is 0.4 mm (k = 1: 1.9 mm) and velocity 0.2 mm/s, same seeds (README, "Estimation").
-Cost: ≈85–95 µs per tick (two messages, one fused update, state()) against 120–170 µs for the
-draft, measured on the same loaded 2-core machine.
+Cost: ≈40 µs per tick in a tight loop, ≈65 µs inside the bench's replay (two messages, one fused
+update, state(), std()), against ≈80 / ≈110 µs with filterpy's generic ``update`` (full H products,
+an explicit inverse, copies of x, P and z) and a Q recomputed whenever dt changed in its last bit.
 """
 from __future__ import annotations
 
@@ -82,6 +85,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from scipy.linalg.lapack import dposv   # scipy: filterpy's own dependency
+
 
 from mavlink_msgs.attitude import euler_to_rotmat, wrap_pi
 from mavlink_msgs.profile import Profile
@@ -105,6 +110,8 @@ R_FLOOR = 1e-4             # a noise-free plant still needs a well-conditioned f
 # The η-dependent Jacobian entries, in the order _predict_step fills them.
 _JR = np.array([3, 3, 4, 4, 5, 5, 3, 4, 5, 3, 5, 6, 6, 6, 7, 7, 7, 8, 8])
 _JC = np.array([10, 11, 10, 11, 10, 11, 3, 3, 3, 4, 4, 3, 4, 5, 3, 4, 5, 3, 4])
+_JFLAT = _JR * N + _JC        # the same entries in the flattened (C-order) A
+_H_CACHE_MAX = 64             # distinct sub-step lengths remembered (ms timestamps give a handful)
 
 
 @dataclass
@@ -129,12 +136,13 @@ class StateEstimator:
         self._r = {"pos": np.array(sd) ** 2, "att": np.array(sa) ** 2}
         # State rows each message measures, in the message's order.
         self._rows = {"pos": np.r_[0:3, 6:9], "att": np.r_[3:6, 9:12]}
-        self._H = {}
-        for k, rows in self._rows.items():
-            H = np.zeros((6, N)); H[np.arange(6), rows] = 1.0
-            self._H[k] = (H, np.diag(self._r[k]))
-        Hj = np.zeros((12, N)); Hj[np.arange(12), np.r_[self._rows["pos"], self._rows["att"]]] = 1.0
-        self._H["both"] = (Hj, np.diag(np.r_[self._r["pos"], self._r["att"]]))
+        # H only selects states: per update kind, the selected rows (in the measurement's order),
+        # the flat indices of the sub-block H P Hᵀ of P, R's diagonal and R as a matrix.
+        self._sel = {}
+        for k, rows in (("pos", self._rows["pos"]), ("att", self._rows["att"]),
+                        ("both", np.r_[self._rows["pos"], self._rows["att"]])):
+            r = np.r_[self._r["pos"], self._r["att"]] if k == "both" else self._r[k]
+            self._sel[k] = (rows, rows[:, None] * N + rows, r, np.diag(r))
         self._Qc = np.diag([KINEMATIC_NOISE ** 2] * 6 + [ACCEL_NOISE ** 2] * 3 + [ANG_ACCEL_NOISE ** 2] * 3
                            + [DIST_ACCEL_NOISE ** 2] * 3 + [DIST_ANG_NOISE ** 2] * 3)
         self._A = np.zeros((N, N))
@@ -145,7 +153,8 @@ class StateEstimator:
         self._A[3, 9] = 1.0                      # φ̇ = p + …; the rest of W is filled per step
         self._A0 = self._A.copy()
         self._A0[ETA, OMG] = np.eye(3)
-        self._q_h, self._q_cache = None, None
+        self._Aflat = self._A.reshape(-1)      # a view: the Jacobian's entries are set through it
+        self._h_cache: dict[float, tuple] = {}
         self._I = np.eye(N)
         self.kf = KalmanFilter(dim_x=N, dim_z=12)
         self.t: float | None = None
@@ -179,15 +188,17 @@ class StateEstimator:
 
     def state(self) -> VehicleState:
         self._flush()
-        x = self.kf.x[:, 0].tolist()     # plain floats: the core's arithmetic is scalar
+        x = self._xv.tolist()            # plain floats: the core's arithmetic is scalar
         return VehicleState(self.t, (x[0], x[1], x[2]), (x[6], x[7], x[8]),
                             euler_to_rotmat(x[3], x[4], x[5]), (x[9], x[10], x[11]))
 
     def std(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """1-σ of the position and velocity estimates (from the covariance P)."""
         self._flush()
-        d = np.sqrt(np.clip(np.diag(self.kf.P), 0.0, None)).tolist()
-        return (d[0], d[1], d[2]), (d[6], d[7], d[8])
+        d = self.kf.P.diagonal().tolist()
+        sq = math.sqrt
+        return ((sq(max(d[0], 0.0)), sq(max(d[1], 0.0)), sq(max(d[2], 0.0))),
+                (sq(max(d[6], 0.0)), sq(max(d[7], 0.0)), sq(max(d[8], 0.0))))
 
     @property
     def disturbance(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -204,7 +215,7 @@ class StateEstimator:
         except (TypeError, ValueError):
             self.counters.rejected += 1
             return False
-        if z.shape != (6,) or not math.isfinite(t) or not np.isfinite(z).all():
+        if z.shape != (6,) or not math.isfinite(t) or not all(map(math.isfinite, z.tolist())):
             self.counters.rejected += 1
             return False
         if self._pending and (t != self._pending_t or kind in self._pending):
@@ -246,21 +257,48 @@ class StateEstimator:
             return
         if len(pend) == 2:
             z = np.concatenate((pend["pos"], pend["att"]))
-            H, R = self._H["both"]
-            iyaw = 8
+            k, iyaw = "both", 8
         else:
             (k, z), = pend.items()
-            H, R = self._H[k]
             iyaw = 2 if k == "att" else None
+        x = self.kf.x
         if iyaw is not None:       # measure yaw on the estimate's side of the ±π cut
-            psi = self.kf.x[5, 0]
+            psi = float(x[5, 0])
             z[iyaw] = psi + wrap_pi(z[iyaw] - psi)
-        self.kf.update(z.reshape(-1, 1), R=R, H=H)
-        self.kf.x[5, 0] = wrap_pi(self.kf.x[5, 0])
+        self._update(z, *self._sel[k])
+        x[5, 0] = wrap_pi(float(x[5, 0]))
+
+    def _update(self, z: np.ndarray, rows: np.ndarray, block: np.ndarray, r: np.ndarray, R: np.ndarray) -> None:
+        """filterpy's ``KalmanFilter.update`` (Joseph form) for a measurement z = H x + v, v ~ N(0, R),
+        where H only selects ``rows`` of the state: term for term the same algebra, on the filter's
+        own x and P, without multiplying by H —
+
+            H P = P[rows, :],  S = H P Hᵀ + R = P[rows][:, rows] + R,  Kᵀ = S⁻¹ H P (Cholesky),
+            x ← x + K (z − x[rows]),
+            P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ = A − (A Hᵀ − K R) Kᵀ  with  A = P − K (H P),
+
+        as P and S are symmetric.  ~15 numpy calls on 18×18 and an explicit inverse become 9 calls on
+        the selected blocks (tests/test_estimator.py checks it against ``filterpy.kalman.update``)."""
+        kf = self.kf
+        P = kf.P
+        HP = P.take(rows, 0)                     # H P (k×18)
+        S = P.take(block)
+        S += R                                   # H P Hᵀ + R
+        # Kᵀ = S⁻¹ H P by Cholesky; LAPACK works in place on Fortran-ordered copies: Sᵀ (= S) and
+        # (P Hᵀ)ᵀ (= H P), the transposes of C-ordered arrays, are that already.
+        _, KT, info = dposv(S.T, P.take(rows, 1).T, overwrite_a=1, overwrite_b=1)
+        if info != 0:                            # S not numerically positive definite: LU, as filterpy
+            KT = np.linalg.solve(P.take(block) + R, HP)
+        K = KT.T
+        xv = self._xv
+        xv += (z - xv.take(rows)) @ KT
+        A = P - K @ HP                           # (I − K H) P
+        kf.P = A - (A.take(rows, 1) - K * r) @ KT
 
     def _reset_prior(self) -> None:
         """Forget everything: the next measurements of each kind initialise their states."""
         self.kf.x = np.zeros((N, 1))
+        self._xv = self.kf.x[:, 0]                 # a view: x is updated in place, never rebound
         self.kf.P = np.diag([100.0] * 12 + [INIT_DIST_SIGMA[0] ** 2] * 3 + [INIT_DIST_SIGMA[1] ** 2] * 3)
         self.t = None
         self._have = {"pos": False, "att": False}
@@ -274,90 +312,94 @@ class StateEstimator:
         for _ in range(n_sub):
             self._predict_step(h)
 
-    def _Q(self, h: float) -> np.ndarray:
-        """Discrete process noise over h: Qc h + (A Qc + Qc Aᵀ) h²/2 + A Qc Aᵀ h³/3, with A the
-        attitude-independent part of the Jacobian (level hover: W = I, no tilt coupling) — the
-        tilt terms change Q by O(h²) of what is already small.  Cached per h."""
-        if h != self._q_h:
+    def _step_constants(self, h: float) -> tuple:
+        """What a sub-step of length h needs that depends on h alone, cached per h (ms timestamps
+        differenced in floating point give a handful of distinct h, not one):
+
+        * Q, the discrete process noise over h: Qc h + (A Qc + Qc Aᵀ) h²/2 + A Qc Aᵀ h³/3, with A the
+          attitude-independent part of the Jacobian (level hover: W = I, no tilt coupling) — the
+          tilt terms change Q by O(h²) of what is already small;
+        * per axis of the discrete rate loop (see _predict_step): aⁿ and (1 + a)/2·(1 − aⁿ)/(n (1 − a))."""
+        c = self._h_cache.get(h)
+        if c is None:
+            if len(self._h_cache) >= _H_CACHE_MAX:
+                self._h_cache.clear()
             A0 = self._A0
             AQ = A0 @ self._Qc
-            self._q_cache = self._Qc * h + (AQ + AQ.T) * (0.5 * h * h) + (AQ @ A0.T) * (h ** 3 / 3.0)
-            self._q_h = h
-        return self._q_cache
-
-    def _thrust_dir(self, phi, th, psi):
-        """R(η) e3, the thrust direction (up to sign) in the world."""
-        sf, cf, st, ct = math.sin(phi), math.cos(phi), math.sin(th), math.cos(th)
-        sp, cp = math.sin(psi), math.cos(psi)
-        return (cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct)
+            Q = self._Qc * h + (AQ + AQ.T) * (0.5 * h * h) + (AQ @ A0.T) * (h ** 3 / 3.0)
+            hr = 1.0 / RATE_LOOP_HZ
+            nr = h / hr
+            rate = []
+            for kw in self.kw:
+                a = 1.0 - kw * hr
+                an = a ** nr
+                rate.append((an, 0.5 * (1.0 + a) * (1.0 - an) / (nr * (1.0 - a))))
+            c = self._h_cache[h] = (Q, *rate)
+        return c
 
     def _predict_step(self, h: float) -> None:
-        x = self.kf.x[:, 0].tolist()
+        """One sub-step of the EKF prediction (module docstring): the mean on the nonlinear model,
+        the covariance through Φ = I + A h + (A h)²/2 with A the Jacobian at the start."""
+        sin, cos = math.sin, math.cos
+        kf = self.kf
+        x = self._xv.tolist()
         phi, th, psi = x[3], x[4], x[5]
-        g, k_m = self.g, self.F_cmd / self.m
-        dax, day, daz = x[12], x[13], x[14]
+        k_m = self.F_cmd / self.m
+        Q, (an0, c0), (an1, c1), (an2, c2) = self._step_constants(h)
         # Rates in closed form for the autopilot's discrete rate loop (period hr, torque held over
         # each period): Ω_{j+1} − Ωt = (1 − Kω hr)(Ω_j − Ωt), Ωt = Ω_cmd + δ/Kω; Ω is linear within
         # a period, so the step's mean rate is Ωt + (Ω₀ − Ωt)·(1 + a)/2·(1 − aⁿ)/(n (1 − a)).
-        om_mean, om_end = [], []
-        hr = 1.0 / RATE_LOOP_HZ
-        nr = h / hr
-        for i in range(3):
-            kw = self.kw[i]
-            tgt = self.rates_cmd[i] + x[15 + i] / kw
-            a = 1.0 - kw * hr
-            an = a ** nr
-            d0 = x[9 + i] - tgt
-            om_mean.append(tgt + d0 * 0.5 * (1.0 + a) * (1.0 - an) / (nr * (1.0 - a)))
-            om_end.append(tgt + d0 * an)
-        p, q, r = om_mean
-
-        def eta_dot(f, t_):
-            sf, cf = math.sin(f), math.cos(f)
-            ct = math.cos(t_)
-            ct = ct if abs(ct) > 1e-3 else math.copysign(1e-3, ct)
-            tt = math.sin(t_) / ct
-            return (p + (sf * q + cf * r) * tt, cf * q - sf * r, (sf * q + cf * r) / ct)
-
-        # η: midpoint rule with the step's mean rates.
-        e0 = eta_dot(phi, th)
-        fm, tm, pm = phi + 0.5 * h * e0[0], th + 0.5 * h * e0[1], psi + 0.5 * h * e0[2]
-        em = eta_dot(fm, tm)
-        f1, t1, p1 = phi + h * em[0], th + h * em[1], psi + h * em[2]
-        # ṙ̇ at the three stages; Simpson for ṙ, ∫(h − s) a ds ≈ h²(a0 + 2 a_m)/6 for r.
-        b0 = self._thrust_dir(phi, th, psi)
-        bm = self._thrust_dir(fm, tm, pm)
-        b1 = self._thrust_dir(f1, t1, p1)
-        dist = (dax, day, daz + g)
-        a0 = [dist[i] - k_m * b0[i] for i in range(3)]
-        am = [dist[i] - k_m * bm[i] for i in range(3)]
-        a1 = [dist[i] - k_m * b1[i] for i in range(3)]
-        xn = list(x)
-        for i in range(3):
-            v0 = x[6 + i]
-            xn[i] = x[i] + h * v0 + h * h * (a0[i] + 2.0 * am[i]) / 6.0
-            xn[6 + i] = v0 + h * (a0[i] + 4.0 * am[i] + a1[i]) / 6.0
-            xn[9 + i] = om_end[i]
-        xn[3], xn[4], xn[5] = f1, t1, wrap_pi(p1)
+        kw0, kw1, kw2 = self.kw
+        rc0, rc1, rc2 = self.rates_cmd
+        tg0, tg1, tg2 = rc0 + x[15] / kw0, rc1 + x[16] / kw1, rc2 + x[17] / kw2
+        p0, q0, r0 = x[9], x[10], x[11]
+        d0, d1, d2 = p0 - tg0, q0 - tg1, r0 - tg2
+        p, q, r = tg0 + d0 * c0, tg1 + d1 * c1, tg2 + d2 * c2
+        # η̇ = W(η) Ω (ZYX; cos θ kept ≥ 1e-3 in magnitude), by the midpoint rule with the mean rates;
+        # R(η) e3, the thrust direction, at the three stages (start, midpoint, end).
+        sf, cf, st, ct0 = sin(phi), cos(phi), sin(th), cos(th)
+        sp, cp = sin(psi), cos(psi)
+        ct = ct0 if abs(ct0) > 1e-3 else math.copysign(1e-3, ct0)
+        tt = st / ct
+        w = sf * q + cf * r
+        fm, tm, pm = phi + 0.5 * h * (p + w * tt), th + 0.5 * h * (cf * q - sf * r), psi + 0.5 * h * (w / ct)
+        sfm, cfm, stm, ctm0 = sin(fm), cos(fm), sin(tm), cos(tm)
+        ctm = ctm0 if abs(ctm0) > 1e-3 else math.copysign(1e-3, ctm0)
+        wm = sfm * q + cfm * r
+        f1, t1, p1 = phi + h * (p + wm * (stm / ctm)), th + h * (cfm * q - sfm * r), psi + h * (wm / ctm)
+        spm, cpm = sin(pm), cos(pm)
+        sf1, cf1, st1, ct1 = sin(f1), cos(f1), sin(t1), cos(t1)
+        sp1, cp1 = sin(p1), cos(p1)
+        # ṙ̇ = g e3 − (F/m) R e3 + d at the three stages; Simpson for ṙ, ∫(h − s) a ds ≈ h²(a0 + 2 a_m)/6 for r.
+        dx, dy, dz = x[12], x[13], x[14] + self.g
+        ax0, ay0, az0 = dx - k_m * (cf * st * cp + sf * sp), dy - k_m * (cf * st * sp - sf * cp), dz - k_m * (cf * ct0)
+        axm, aym, azm = (dx - k_m * (cfm * stm * cpm + sfm * spm), dy - k_m * (cfm * stm * spm - sfm * cpm),
+                         dz - k_m * (cfm * ctm0))
+        ax1, ay1, az1 = (dx - k_m * (cf1 * st1 * cp1 + sf1 * sp1), dy - k_m * (cf1 * st1 * sp1 - sf1 * cp1),
+                         dz - k_m * (cf1 * ct1))
+        vx, vy, vz = x[6], x[7], x[8]
+        hh = h * h
+        x[0] += h * vx + hh * (ax0 + 2.0 * axm) / 6.0
+        x[1] += h * vy + hh * (ay0 + 2.0 * aym) / 6.0
+        x[2] += h * vz + hh * (az0 + 2.0 * azm) / 6.0
+        x[3], x[4], x[5] = f1, t1, wrap_pi(p1)
+        x[6] = vx + h * (ax0 + 4.0 * axm + ax1) / 6.0
+        x[7] = vy + h * (ay0 + 4.0 * aym + ay1) / 6.0
+        x[8] = vz + h * (az0 + 4.0 * azm + az1) / 6.0
+        x[9], x[10], x[11] = tg0 + d0 * an0, tg1 + d1 * an1, tg2 + d2 * an2
 
         # Covariance: Jacobian at the start of the step (only its η-dependent entries change).
-        sf, cf, st, ct = math.sin(phi), math.cos(phi), math.sin(th), math.cos(th)
-        sp, cp = math.sin(psi), math.cos(psi)
-        ct = ct if abs(ct) > 1e-3 else math.copysign(1e-3, ct)
-        tt, sec2 = st / ct, 1.0 / (ct * ct)
-        p0, q0, r0 = x[9], x[10], x[11]
+        sec2 = 1.0 / (ct * ct)
         # η̇ = W(η) Ω, ZYX: φ̇ = p + sφ tθ q + cφ tθ r, θ̇ = cφ q − sφ r, ψ̇ = (sφ q + cφ r)/cθ;
         # ṙ̇ = g e3 − (F/m) R e3 + d, R e3 = (cφ sθ cψ + sφ sψ, cφ sθ sψ − sφ cψ, cφ cθ).
-        A = self._A
-        A[_JR, _JC] = (
+        self._Aflat[_JFLAT] = (
             sf * tt, cf * tt, cf, -sf, sf / ct, cf / ct,
             (cf * q0 - sf * r0) * tt, -sf * q0 - cf * r0, (cf * q0 - sf * r0) / ct,
             (sf * q0 + cf * r0) * sec2, (sf * q0 + cf * r0) * st * sec2,
             k_m * (sf * st * cp - cf * sp), -k_m * cf * ct * cp, k_m * (cf * st * sp - sf * cp),
             k_m * (sf * st * sp + cf * cp), -k_m * cf * ct * sp, -k_m * (cf * st * cp + sf * sp),
             k_m * sf * ct, k_m * cf * st)
-        Ah = A * h
+        Ah = self._A * h
         Phi = self._I + Ah + 0.5 * (Ah @ Ah)
-        P = self.kf.P
-        self.kf.P = Phi @ P @ Phi.T + self._Q(h)
-        self.kf.x = np.array(xn).reshape(N, 1)
+        kf.P = Phi @ kf.P @ Phi.T + Q
+        self._xv[:] = x

@@ -155,3 +155,28 @@ def test_noise_free_estimate_tracks_the_truth():
     lim = {"position": 1e-3, "velocity": 5e-3, "attitude": 1e-3, "rates": 5e-3}
     for ch, v in res.est_sq_err.items():
         assert v < lim[ch], f"{ch}: {v:.2e}"
+
+
+def test_selection_update_equals_filterpys_update():
+    """The update on the selected blocks of P (H only selects states) is filterpy's
+    KalmanFilter.update term for term: same x and P on a random prior, for each message kind."""
+    import numpy as np
+    from filterpy.kalman import KalmanFilter
+
+    rng = np.random.default_rng(7)
+    for kind in ("pos", "att", "both"):
+        est = StateEstimator(PROFILE, 1.0)
+        rows, _, r, R = est._sel[kind]
+        M = rng.standard_normal((18, 18)) * 0.05
+        P0, x0 = M @ M.T + np.eye(18) * 1e-4, rng.standard_normal(18) * 0.1
+        z = rng.standard_normal(len(rows)) * 0.1
+        est.kf.P = P0.copy()
+        est._xv[:] = x0
+        est._update(z.copy(), *est._sel[kind])
+        ref = KalmanFilter(dim_x=18, dim_z=len(rows))
+        ref.x, ref.P = x0.reshape(-1, 1).copy(), P0.copy()
+        H = np.zeros((len(rows), 18))
+        H[np.arange(len(rows)), rows] = 1.0
+        ref.update(z.reshape(-1, 1), R=R, H=H)
+        assert np.abs(est.kf.x - ref.x).max() < 1e-12, kind
+        assert np.abs(est.kf.P - ref.P).max() < 1e-12, kind
