@@ -21,7 +21,6 @@ import random
 import select
 import signal
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,8 +31,8 @@ from pymavlink.dialects.v10 import ardupilotmega as apm_v1  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as apm  # noqa: E402
 
 import pytest  # noqa: E402
+from procs import ProcGroup  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 HOVER = 0.45 * 9.81 / 36.0      # profile "paper": thrust = m g / 36 N
 COMPANION = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
 CMD_TMO = TLM_TMO = 0.5         # the companion's defaults (QS_CMD_TMO, QS_TLM_TMO)
@@ -67,68 +66,12 @@ limit = [0.6]
 
 # -- processes -------------------------------------------------------------------------------
 
-class Proc:
-    """A subprocess with its output in files (a full pipe must never block it)."""
-
-    def __init__(self, tmp_path: Path, name: str, args: list[str]):
-        self.name = name
-        self.out, self.err = tmp_path / f"{name}.out", tmp_path / f"{name}.err"
-        with open(self.out, "w") as o, open(self.err, "w") as e:
-            self.proc = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=o, stderr=e)
-
-    def stdout(self) -> str:
-        return self.out.read_text()
-
-    def stderr(self) -> str:
-        return self.err.read_text()
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def send_signal(self, sig) -> None:
-        if self.alive():
-            self.proc.send_signal(sig)
-
-    def stop(self, sig=signal.SIGINT, timeout: float = 10.0) -> int:
-        """Ask it to stop (it reports and exits); kill it if it does not within timeout."""
-        self.send_signal(sig)
-        try:
-            return self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            raise AssertionError(f"{self.name} did not stop on {sig!r}")
-
-    def kill(self) -> None:
-        if self.alive():
-            self.proc.send_signal(signal.SIGCONT)    # a stopped process must not outlive us
-            self.proc.kill()
-        self.proc.wait(timeout=10)
-
-    def plant_port(self, timeout: float = 20.0) -> int:
-        """The port the plant's ``--connect udpin:127.0.0.1:0`` bound ('quad-plant: link CONN local H:P')."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for line in self.stdout().splitlines():
-                if line.startswith("quad-plant: link udpin"):
-                    return int(line.rsplit(":", 1)[1])
-            assert self.alive(), self.stderr()
-            time.sleep(0.05)
-        raise AssertionError(f"no link line from the plant: {self.stdout()!r} {self.stderr()!r}")
-
-
 @pytest.fixture
 def procs(tmp_path):
-    """start(name, *args) -> Proc; every process is killed when the test ends, pass or fail."""
-    started: list[Proc] = []
-
-    def start(name: str, *args: str) -> Proc:
-        p = Proc(tmp_path, name, list(args))
-        started.append(p)
-        return p
-
-    yield start
-    for p in started:
-        p.kill()
+    """start(name, *args) -> Proc running ``python *args``; every process is killed when the test ends,
+    pass or fail."""
+    with ProcGroup(tmp_path, kill=True) as group:
+        yield lambda name, *args: group.start(name, [sys.executable, *args])
 
 
 @pytest.fixture
@@ -482,7 +425,7 @@ def test_refused_setpoints_never_reach_the_vehicle(procs, rigs, scenario, tmp_pa
     banner = rig.comp.stdout()
     line = [ln for ln in banner.splitlines() if "refused setpoints" in ln][0]
     assert ("MANUAL_CONTROL" in line) != allow and "RC_CHANNELS_OVERRIDE" in line
-    assert rig.comp.stop() == 130
+    assert rig.comp.stop(signal.SIGINT, check=True) == 130
     line = counters_line(rig.comp.stderr())
     assert counter(line, "bypass") == 3 * len(refused)
 
@@ -516,7 +459,7 @@ def read_truth(path: Path) -> list[dict]:
 def start_plant(procs, scenario, tmp_path, *extra):
     plant = procs("plant", "-m", "plant", "--scenario", str(scenario), "--connect", "udpin:127.0.0.1:0",
                   "--truth-log", str(tmp_path / "truth.csv"), "--speed", "1", *extra)
-    return plant, plant.plant_port()
+    return plant, plant.local_port("udpin", timeout=20.0)
 
 
 def test_failsafes_commander_then_telemetry_with_the_plant(procs, rigs, scenario, tmp_path):
@@ -559,8 +502,8 @@ def test_failsafes_commander_then_telemetry_with_the_plant(procs, rigs, scenario
     assert rig.pump(3.0, until=lambda: first_text(cm, "telemetry back", t_cont))
     LATENCIES["telemetry back (STATUSTEXT, from SIGCONT)"] = first_text(cm, "telemetry back", t_cont)[0] - t_cont
     rig.pump(1.5)
-    assert plant.stop(signal.SIGTERM) == 0, plant.stderr()
-    assert rig.comp.stop() == 130
+    assert plant.stop(signal.SIGTERM, check=True) == 0, plant.stderr()
+    assert rig.comp.stop(signal.SIGINT, check=True) == 130
     print("\nlatencies:", {k: round(v, 3) for k, v in LATENCIES.items()})
     # The plant never timed out: the companion kept commanding it through both holds.
     plant_texts = [s for _, s in cm.texts() if "timeout" in s.lower()]
@@ -727,7 +670,7 @@ def test_bad_input_at_every_socket(procs, rigs, scenario):
     assert any("refused SET_ATTITUDE_TARGET for system 7" in s for s in texts), texts
     assert any("input" in s and "bad" in s for s in texts), texts
     # ... and in the counters line on stderr (the final report, on SIGINT).
-    assert rig.comp.stop() == 130
+    assert rig.comp.stop(signal.SIGINT, check=True) == 130
     err = rig.comp.stderr()
     assert "Traceback" not in err, err
     line = counters_line(err)
@@ -861,7 +804,7 @@ def test_limit_changed_in_flight_and_barrier_values(procs, rigs, scenario, tmp_p
     LATENCIES["back inside the new limit (wall s)"] = t_in - t_set
     rig.pump(3.0)
     t_end = time.monotonic()
-    assert plant.stop(signal.SIGTERM) == 0, plant.stderr()
+    assert plant.stop(signal.SIGTERM, check=True) == 0, plant.stderr()
     # NAMED_VALUE_FLOAT with each active barrier's h, at a few Hz, to every ground endpoint.
     for peer in (rig.cmdr, rig.gcs):
         for code in ("LP", "TL"):

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+from procs import REPO, ProcGroup
 
 from companion import pilot as pilot_mod
 from companion.pilot import Pilot
@@ -23,51 +24,8 @@ from mavlink_msgs.dialect import mavlink, new_encoder
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario
 
-REPO = Path(__file__).resolve().parents[1]
 
-
-# -- helpers (the subprocess pattern of test_plant_mavlink.py, copied: tests don't import tests) ----
-
-class Proc:
-    """A subprocess with stdout/stderr to files (a full pipe must never block it)."""
-
-    def __init__(self, tmp_path: Path, name: str, *args: str):
-        self.out = tmp_path / f"{name}.out"
-        self.err = tmp_path / f"{name}.err"
-        with open(self.out, "w") as o, open(self.err, "w") as e:
-            self.proc = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=o, stderr=e)
-
-    def stdout(self) -> str:
-        return self.out.read_text()
-
-    def stderr(self) -> str:
-        return self.err.read_text()
-
-    def wait(self, timeout: float) -> int:
-        return self.proc.wait(timeout=timeout)
-
-    def local_port(self, timeout: float = 10.0) -> int:
-        """The port the plant's udpin link bound ('quad-plant: link CONN local HOST:PORT')."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            m = re.search(r"quad-plant: link \S+ local [\d.]+:(\d+)", self.stdout())
-            if m:
-                return int(m.group(1))
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"no link line: {self.stdout()!r} / {self.stderr()!r}")
-
-    def stop(self, timeout: float = 10.0) -> None:
-        """SIGTERM (the plant then writes its exit line and closes the truth log), else SIGKILL."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-
+# -- helpers ---------------------------------------------------------------------------------------
 
 def read_truth(path: Path) -> list[dict]:
     with open(path) as f:
@@ -84,22 +42,15 @@ def t0_of(fly_out: str) -> float:
 def fly_against_plant(tmp_path: Path, fly_args: list[str], plant_args: list[str], timeout: float = 30.0):
     """Run a lockstep plant and fly against it; (fly rc, fly stdout, fly stderr, truth rows, plant stderr)."""
     truth = tmp_path / "truth.csv"
-    plant = Proc(tmp_path, "plant", "-m", "plant", "--lockstep", "--connect", "udpin:127.0.0.1:0",
-                 "--truth-log", str(truth), "--duration", "120", *plant_args)
-    fly = None
-    try:
+    with ProcGroup(tmp_path, kill=True) as procs:
+        plant = procs.start("plant", [sys.executable, "-m", "plant", "--lockstep", "--connect", "udpin:127.0.0.1:0",
+                                      "--truth-log", str(truth), "--duration", "120", *plant_args])
         port = plant.local_port()
-        fly = Proc(tmp_path, "fly", "-m", "companion", "fly", "--connect", f"udpout:127.0.0.1:{port}", *fly_args)
+        fly = procs.start("fly", [sys.executable, "-m", "companion", "fly", "--connect", f"udpout:127.0.0.1:{port}",
+                                  *fly_args])
         rc = fly.wait(timeout)
         plant.stop()
         return rc, fly.stdout(), fly.stderr(), read_truth(truth), plant.stderr()
-    finally:
-        if fly is not None and fly.proc.poll() is None:
-            fly.proc.kill()
-            fly.proc.wait(timeout=10)
-        if plant.proc.poll() is None:
-            plant.proc.kill()
-            plant.proc.wait(timeout=10)
 
 
 SCENARIO = """\

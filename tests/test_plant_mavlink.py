@@ -17,44 +17,15 @@ from pymavlink import mavutil                            # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as apm  # noqa: E402
 
 import pytest  # noqa: E402
+from procs import Proc  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 PAPER_HOVER = 0.45 * 9.81 / 36.0           # profile "paper": F = thrust * 36 N
 OFFBOARD = 6 << 16
 
 
-class Plant:
-    """A quad-plant subprocess, output to files (a full pipe must never block it)."""
-
-    def __init__(self, tmp_path: Path, *args: str, name: str = "plant"):
-        self.out = tmp_path / f"{name}.out"
-        self.err = tmp_path / f"{name}.err"
-        with open(self.out, "w") as o, open(self.err, "w") as e:
-            self.proc = subprocess.Popen([sys.executable, "-m", "plant", *args], cwd=REPO, stdout=o, stderr=e)
-
-    def wait(self, timeout: float) -> int:
-        return self.proc.wait(timeout=timeout)
-
-    def stderr(self) -> str:
-        return self.err.read_text()
-
-    def stdout(self) -> str:
-        return self.out.read_text()
-
-    def local_port(self, kind: str, timeout: float = 10.0) -> int:
-        """The port a --connect link bound (the plant prints 'link CONN local HOST:PORT')."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for line in self.stdout().splitlines():
-                if line.startswith(f"quad-plant: link {kind}"):
-                    return int(line.rsplit(":", 1)[1])
-            time.sleep(0.05)
-        raise AssertionError(f"no {kind} link line in {self.stdout()!r} / {self.stderr()!r}")
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
+def start_plant(tmp_path: Path, *args: str, name: str = "plant") -> Proc:
+    """``python -m plant *args``, output to files."""
+    return Proc(tmp_path, name, [sys.executable, "-m", "plant", *args])
 
 
 class Client:
@@ -147,8 +118,8 @@ def client():
 # -- real time -------------------------------------------------------------------------------
 
 def test_arm_offboard_stream_rates_timeout_hold_and_resume(tmp_path, client):
-    plant = Plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--truth-log",
-                  str(tmp_path / "truth.csv"), "--duration", "60")
+    plant = start_plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--truth-log",
+                        str(tmp_path / "truth.csv"), "--duration", "60")
     try:
         hb = client.heartbeat()
         assert hb is not None, plant.stderr()
@@ -226,8 +197,8 @@ def test_arm_offboard_stream_rates_timeout_hold_and_resume(tmp_path, client):
 
 
 def test_ardupilot_dialect_heartbeat_and_guided(tmp_path, client):
-    plant = Plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--dialect", "ardupilot",
-                  "--duration", "30")
+    plant = start_plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--dialect", "ardupilot",
+                        "--duration", "30")
     try:
         hb = client.heartbeat()
         assert hb.autopilot == apm.MAV_AUTOPILOT_ARDUPILOTMEGA
@@ -249,7 +220,7 @@ def test_bad_profile_is_a_clear_error_with_exit_2(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\n')
     for args in (["--profile", "no-such-profile"], ["--profile", str(bad)], ["--scenario", "nope"]):
-        p = Plant(tmp_path, *args, name="bad")
+        p = start_plant(tmp_path, *args, name="bad")
         try:
             assert p.wait(30) == 2
             assert "error" in p.stderr()
@@ -263,9 +234,9 @@ def lockstep_flight(tmp_path: Path, name: str, sim_seconds: float = 3.0, extra=(
     """Fly a deterministic client against a lockstep plant; return the truth log's bytes."""
     c = Client()
     truth = tmp_path / f"{name}.csv"
-    plant = Plant(tmp_path, "--connect", f"udpout:127.0.0.1:{c.port}", "--lockstep", "--seed", "7",
-                  "--position", "0,0,-2", "--velocity", "0.5,0,0", "--truth-log", str(truth),
-                  "--duration", str(sim_seconds), "--lockstep-timeout", "5", *extra, name=name)
+    plant = start_plant(tmp_path, "--connect", f"udpout:127.0.0.1:{c.port}", "--lockstep", "--seed", "7",
+                        "--position", "0,0,-2", "--velocity", "0.5,0,0", "--truth-log", str(truth),
+                        "--duration", str(sim_seconds), "--lockstep-timeout", "5", *extra, name=name)
     try:
         answered = -1
         end = time.monotonic() + 60
@@ -353,8 +324,8 @@ def malformed_datagrams(n: int, seed: int = 5):
 
 def test_fuzz_ten_thousand_malformed_datagrams_while_flying(tmp_path, client):
     truth = tmp_path / "fuzz.csv"
-    plant = Plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--connect", "udpin:127.0.0.1:0",
-                  "--position", "0,0,-2", "--truth-log", str(truth), "--duration", "9")
+    plant = start_plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--connect", "udpin:127.0.0.1:0",
+                        "--position", "0,0,-2", "--truth-log", str(truth), "--duration", "9")
     fuzz = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         port = plant.local_port("udpin")
@@ -416,8 +387,8 @@ def test_fuzz_ten_thousand_malformed_datagrams_while_flying(tmp_path, client):
 
 
 def test_scenario_start_is_airborne_armed_in_offboard_and_speed_scales_sim_time(tmp_path, client):
-    plant = Plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--scenario", "hover",
-                  "--speed", "4", "--duration", "20")
+    plant = start_plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--scenario", "hover",
+                        "--speed", "4", "--duration", "20")
     try:
         hb = client.heartbeat()
         assert hb.base_mode & apm.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == OFFBOARD
@@ -434,8 +405,8 @@ def test_scenario_start_is_airborne_armed_in_offboard_and_speed_scales_sim_time(
 
 
 def test_lockstep_waits_for_the_answer_and_resends_the_tick(tmp_path, client):
-    plant = Plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--lockstep", "--position", "0,0,-1",
-                  "--duration", "10", "--lockstep-timeout", "3")
+    plant = start_plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--lockstep", "--position", "0,0,-1",
+                        "--duration", "10", "--lockstep-timeout", "3")
     try:
         assert client.heartbeat() is not None
         client.wait_for(lambda m: False, 1.2)               # nobody answers: sim time stands still

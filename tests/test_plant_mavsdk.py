@@ -1,24 +1,12 @@
 """quad-plant with a real MAVSDK client (peers.md): discovery, arm, offboard attitude-rate stream,
 is_active() while offboard.  Skipped where the ``mavsdk`` package (4.x native binding) is absent."""
 import asyncio
-import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from procs import Proc, free_udp_port
 
 mavsdk = pytest.importorskip("mavsdk.asyncio", reason="mavsdk (4.x) not installed")
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def free_udp_port() -> int:
-    import socket
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def test_mavsdk_arms_starts_offboard_and_climbs(tmp_path):
@@ -27,10 +15,8 @@ def test_mavsdk_arms_starts_offboard_and_climbs(tmp_path):
 
     port = free_udp_port()
     truth = tmp_path / "truth.csv"
-    with open(tmp_path / "plant.err", "w") as err:
-        plant = subprocess.Popen([sys.executable, "-m", "plant", "--connect", f"udpout:127.0.0.1:{port}",
-                                  "--duration", "60", "--truth-log", str(truth)], cwd=REPO,
-                                 stdout=subprocess.DEVNULL, stderr=err)
+    plant = Proc(tmp_path, "plant", [sys.executable, "-m", "plant", "--connect", f"udpout:127.0.0.1:{port}",
+                                     "--duration", "60", "--truth-log", str(truth)])
 
     async def fly():
         sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
@@ -54,6 +40,5 @@ def test_mavsdk_arms_starts_offboard_and_climbs(tmp_path):
         assert all(active)
     finally:
         plant.kill()
-        plant.wait()
     last = truth.read_text().splitlines()[-1].split(",")
     assert float(last[3]) < -1.0                 # climbed under MAVSDK's 0.16 thrust stream

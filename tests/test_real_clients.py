@@ -33,19 +33,17 @@ from __future__ import annotations
 import asyncio
 import csv
 import math
-import os
 import re
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import pytest
+from procs import ProcGroup, free_udp_port
 
-REPO = Path(__file__).resolve().parents[1]
 TOL = 0.005               # m, see the module docstring
 HOVER = 0.45 * 9.81 / 36.0   # paper profile: m g / F_max = 0.1226
 
@@ -91,88 +89,31 @@ limit = [2.0]
 
 # -- processes -------------------------------------------------------------------------------------
 
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+# stdout and stderr to one NAME.log each, Python children unbuffered (their output is read while they run);
+# all stopped when the ``with`` block ends, SIGTERM first (the plant then closes its truth log), SIGKILL after 10 s.
+Procs = partial(ProcGroup, merged=True, unbuffered=True)
 
 
-class Procs:
-    """Child processes with stdout+stderr to a file each (a full pipe must never block one); all are
-    stopped on exit, SIGTERM first (the plant then closes its truth log), SIGKILL after 10 s."""
-
-    def __init__(self, tmp_path: Path):
-        self.tmp = tmp_path
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.logs: dict[str, Path] = {}
-
-    def start(self, name: str, argv: list[str], **kw) -> subprocess.Popen:
-        log = self.tmp / f"{name}.log"
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        with open(log, "w") as f:
-            p = subprocess.Popen(argv, cwd=kw.pop("cwd", REPO), stdout=f, stderr=subprocess.STDOUT, env=env, **kw)
-        self.procs[name], self.logs[name] = p, log
-        return p
-
-    def out(self, name: str) -> str:
-        return self.logs[name].read_text(errors="replace")
-
-    def wait_for(self, name: str, pattern: str, timeout: float) -> re.Match:
-        end = time.monotonic() + timeout
-        while True:
-            m = re.search(pattern, self.out(name))
-            if m:
-                return m
-            p = self.procs[name]
-            if p.poll() is not None or time.monotonic() > end:
-                why = f"exited {p.returncode}" if p.poll() is not None else f"not within {timeout:g} s"
-                raise AssertionError(f"{name}: no {pattern!r} ({why}); its output:\n{self.out(name)[-3000:]}")
-            time.sleep(0.05)
-
-    def stop(self, name: str) -> None:
-        p = self.procs[name]
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
-
-    def stop_all(self) -> None:
-        for name in reversed(list(self.procs)):
-            self.stop(name)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.stop_all()
-
-
-def start_plant(procs: Procs, scenario: Path, truth: Path, connect: str = "udpin:127.0.0.1:0") -> int | None:
+def start_plant(procs: ProcGroup, scenario: Path, truth: Path, connect: str = "udpin:127.0.0.1:0") -> int | None:
     """The plant in real time (MAVSDK streams by the wall clock: never --lockstep); its udpin port."""
-    procs.start("plant", [sys.executable, "-m", "plant", "--scenario", str(scenario), "--connect", connect,
-                          "--truth-log", str(truth), "--noise", "none", "--duration", "90"])
-    m = procs.wait_for("plant", r"quad-plant: link \S+ local [\d.]+:(\d+)", 15)
-    return int(m.group(1))
+    plant = procs.start("plant", [sys.executable, "-m", "plant", "--scenario", str(scenario), "--connect", connect,
+                                  "--truth-log", str(truth), "--noise", "none", "--duration", "90"])
+    return plant.local_port(timeout=15)
 
 
-def start_companion(procs: Procs, scenario: Path, vehicle_port: int, commander_port: int, gcs_port: int) -> None:
+def start_companion(procs: ProcGroup, scenario: Path, vehicle_port: int, commander_port: int, gcs_port: int) -> None:
     procs.start("companion", [sys.executable, "-m", "companion", "run",
                               "--vehicle", f"udpout:127.0.0.1:{vehicle_port}",
                               "--commander", f"udpout:127.0.0.1:{commander_port}",
                               "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--scenario", str(scenario),
                               "--noise-scale", "0"])     # the plant runs noise-free: the Kalman filter is told so
-    procs.wait_for("companion", r"refused setpoints", 15)     # the banner's last line: it is running
+    procs["companion"].wait_for(r"refused setpoints", 15)     # the banner's last line: it is running
 
 
-def companion_counters(procs: Procs) -> dict[str, int]:
+def companion_counters(procs: ProcGroup) -> dict[str, int]:
     """The newest periodic '[companion] safe sent N, nominal N, intervened N, infeasible N, ...' line."""
-    lines = [l for l in procs.out("companion").splitlines() if l.startswith("[companion]")]
-    assert lines, procs.out("companion")
+    lines = [l for l in procs["companion"].stdout().splitlines() if l.startswith("[companion]")]
+    assert lines, procs["companion"].stdout()
     return {k.replace(" ", "_"): int(v) for v, k in
             [(m.group(2), m.group(1)) for m in re.finditer(r"(safe sent|nominal|intervened|infeasible) (\d+)", lines[-1])]}
 
@@ -259,7 +200,7 @@ def test_mavsdk_offboard_through_companion_stays_inside(tmp_path):
         start_companion(procs, scn, vport, commander, free_udp_port())
         rep = run_mavsdk(commander)
         counters = companion_counters(procs)
-        procs.stop("plant")
+        procs["plant"].stop()
     rows = read_truth(truth)
     xs, ys, zs = ([r[k] for r in rows] for k in ("x", "y", "z"))
     tilt = max(math.acos(max(-1.0, min(1.0, 1 - 2 * (r["qx"] ** 2 + r["qy"] ** 2)))) for r in rows)
@@ -284,7 +225,7 @@ def test_mavsdk_same_commands_without_companion_leave(tmp_path):
     with Procs(tmp_path) as procs:
         start_plant(procs, scn, truth, connect=f"udpout:127.0.0.1:{port}")
         rep = run_mavsdk(port)
-        procs.stop("plant")
+        procs["plant"].stop()
     xs = [r["x"] for r in read_truth(truth)]
     print(f"\nMAVSDK direct: is_active {rep['active']}, max x {max(xs):.3f} m")
     assert rep["active"] and all(rep["active"]), rep
@@ -332,31 +273,31 @@ def test_mavproxy_reads_and_sets_companion_parameters(tmp_path):
                          cwd=tmp_path, stdin=subprocess.PIPE, text=True)
 
         def send(cmd: str) -> None:
-            mp.stdin.write(cmd + "\n")
-            mp.stdin.flush()
+            mp.proc.stdin.write(cmd + "\n")
+            mp.proc.stdin.flush()
 
-        procs.wait_for("mavproxy", r"Received \d+ parameters", 20)      # its own fetch on connecting
+        mp.wait_for(r"Received \d+ parameters", 20)      # its own fetch on connecting
         send("param fetch")
-        procs.wait_for("mavproxy", r"(?s)Requested parameter list.*Received \d+ parameters", 10)
+        mp.wait_for(r"(?s)Requested parameter list.*Received \d+ parameters", 10)
         send("param show QS_*")
-        procs.wait_for("mavproxy", r"QS_TLM_TMO\s+\S+", 10)
-        procs.wait_for("fly", r"fly: t= *6\.\d\d s", 30)   # pushed against x = 2 m for 6 s
+        mp.wait_for(r"QS_TLM_TMO\s+\S+", 10)
+        procs["fly"].wait_for(r"fly: t= *6\.\d\d s", 30)   # pushed against x = 2 m for 6 s
         send("param set QS_LP_LIM1 1.0")
         for _ in range(20):               # 'param show' reads MAVProxy's cache: until the answer is in it
             time.sleep(0.25)
             send("param show QS_LP_LIM1")
-            if re.search(r"QS_LP_LIM1\s+1\.0\b", procs.out("mavproxy")):
+            if re.search(r"QS_LP_LIM1\s+1\.0\b", mp.stdout()):
                 break
-        procs.wait_for("mavproxy", r"QS_LP_LIM1\s+1\.0\b", 2)
+        mp.wait_for(r"QS_LP_LIM1\s+1\.0\b", 2)
         time.sleep(7.0)                                   # 5 s to re-enter the smaller set, 2 s inside it
         send("exit")
-        mp.stdin.close()
+        mp.proc.stdin.close()
         try:
             mp.wait(timeout=15)
         except subprocess.TimeoutExpired:
-            pytest.fail(f"MAVProxy did not exit on 'exit':\n{procs.out('mavproxy')[-2000:]}")
-        procs.stop("plant")
-        mp_out = procs.out("mavproxy")
+            pytest.fail(f"MAVProxy did not exit on 'exit':\n{mp.stdout()[-2000:]}")
+        procs["plant"].stop()
+        mp_out = mp.stdout()
 
     # What MAVProxy showed: every QS_* parameter the companion announced, with the new value after the set.
     msgs = read_tlog(tlog)

@@ -13,13 +13,13 @@ simulator state, not the EKF), converted to NED around the vehicle's start on th
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from procs import ProcGroup, free_udp_port
 from pymavlink import mavutil
 
 SITL = os.environ.get("ARDUPILOT_SITL")
@@ -63,12 +63,6 @@ limit = [0.5]
 """
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def defaults_file() -> str | None:
     env = os.environ.get("ARDUPILOT_SITL_DEFAULTS")
     if env:
@@ -88,14 +82,12 @@ def ned(lat_e7: int, lon_e7: int, alt: float, origin) -> tuple[float, float, flo
 
 @pytest.fixture
 def stack(tmp_path):
-    procs = []
-    pv, pc, pg = free_port(), free_port(), free_port()
+    pv, pc, pg = free_udp_port(), free_udp_port(), free_udp_port()
     (tmp_path / "scenario.toml").write_text(SCENARIO)
     sitl = [SITL, "--model", "quad", "--speedup", "5", "-I0", "-w", "--serial0", f"udpclient:127.0.0.1:{pv}"]
     d = defaults_file()
     if d:
         sitl += ["--defaults", d]
-    logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("sitl", "companion", "fly")}
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{pg}", dialect="ardupilotmega", source_system=250,
                                      source_component=1)
     comp = [sys.executable, "-m", "companion", "run", "--vehicle", f"udpin:127.0.0.1:{pv}",
@@ -103,32 +95,23 @@ def stack(tmp_path):
             "--scenario", str(tmp_path / "scenario.toml"), "--profile", "arducopter-sitl",
             "--noise-scale", "0", "--tlog", str(tmp_path / "flight.tlog")]
     try:
-        procs.append(subprocess.Popen(comp, stdout=logs["companion"], stderr=subprocess.STDOUT))
-        time.sleep(0.5)
-        procs.append(subprocess.Popen(sitl, cwd=tmp_path, stdout=logs["sitl"], stderr=subprocess.STDOUT))
-        yield tmp_path, gcs, pc, procs
+        with ProcGroup(tmp_path, merged=True) as procs:      # NAME.log each; SIGTERM, SIGKILL after 10 s
+            procs.start("companion", comp)
+            time.sleep(0.5)
+            procs.start("sitl", sitl, cwd=tmp_path)
+            yield tmp_path, gcs, pc, procs
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
         gcs.close()
 
 
 def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_truth(stack):
     tmp, gcs, pc, procs = stack
-    fly = subprocess.Popen([sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}",
-                            "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "120",
-                            "--connect-timeout", "60", "--telemetry-timeout", "10"],
-                           stdout=subprocess.PIPE, stderr=open(tmp / "fly.log", "w"), text=True)
-    procs.append(fly)
+    fly = procs.start("fly", [sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}",
+                              "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "120",
+                              "--connect-timeout", "60", "--telemetry-timeout", "10"], merged=False)
     origin, truth, asked, texts = None, [], 0.0, []
     deadline = time.monotonic() + 240
-    while fly.poll() is None and time.monotonic() < deadline:
+    while fly.alive() and time.monotonic() < deadline:
         if time.monotonic() > asked:                 # SIM_STATE at 50 Hz, asked through the companion
             asked = time.monotonic() + 5.0
             gcs.mav.command_long_send(1, 1, 511, 0, 108, 20000, 0, 0, 0, 0, 0)
@@ -142,8 +125,8 @@ def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_tru
             if origin is None:
                 origin = (lat, lon, m.alt)
             truth.append(ned(lat, lon, m.alt, origin))
-    assert fly.poll() is not None, f"fly did not finish; its log:\n{(tmp / 'fly.log').read_text()[-2000:]}"
-    assert fly.returncode == 0, f"fly failed:\n{(tmp / 'fly.log').read_text()[-2000:]}"
+    assert fly.proc.poll() is not None, f"fly did not finish; its log:\n{fly.stderr()[-2000:]}"
+    assert fly.proc.returncode == 0, f"fly failed:\n{fly.stderr()[-2000:]}"
     flying = [p for p in truth if p[2] < -3.0]
     assert len(flying) > 500, f"only {len(flying)} SIM_STATE samples airborne; STATUSTEXT: {texts[-10:]}"
     xmax = max(abs(p[0]) for p in flying)
@@ -155,10 +138,10 @@ def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_tru
     # `safety-companion report` on this flight's tlog (no truth CSV): it finds SITL's SIM_STATE.
     import json
     import re
-    for p in procs[:-1]:
-        p.send_signal(signal.SIGTERM)
-        p.wait(timeout=10)
-    t0 = re.search(r"t=0 at vehicle ([0-9.]+) s", fly.stdout.read())
+    for name in ("companion", "sitl"):
+        procs[name].send_signal(signal.SIGTERM)
+        procs[name].wait(timeout=10)
+    t0 = re.search(r"t=0 at vehicle ([0-9.]+) s", fly.stdout())
     (tmp / "run.json").write_text(json.dumps({"reference_t0": float(t0.group(1)) if t0 else 0.0}))
     rep = subprocess.run([sys.executable, "-m", "companion", "report", str(tmp)], capture_output=True, text=True,
                          timeout=120)
