@@ -2,6 +2,7 @@
 
     safety-companion sim --scenario NAME|FILE|all [--out DIR] [--no-filter] [--noise none|X] ...
     safety-companion fly --connect CONN --scenario NAME|FILE [--rate-hz tick|HZ] [--duration S] ...
+    safety-companion identify --connect CONN --base-profile NAME|FILE --out FILE.toml [--dialect auto]
     safety-companion bench [--steps N] [--seconds S] [--json FILE] [--parts stages,latency,...]
 
 Bad profiles, scenarios or options are a clear message on stderr and exit status 2.
@@ -136,6 +137,32 @@ def cmd_fly(args) -> int:
         return pilot.fly(p, link, quiet=args.quiet)
 
 
+def cmd_identify(args) -> int:
+    from mavlink_msgs.link import Link
+
+    from . import identify, pilot
+
+    base = load_profile(args.base_profile)
+    out = Path(args.out)
+    if out.suffix != ".toml":
+        raise ValueError(f"--out {args.out}: expected a .toml file")
+    if not out.parent.is_dir():
+        raise ValueError(f"--out {args.out}: no such directory {out.parent}")
+    name = args.name or out.stem
+    ident = identify.Identifier(base, dialect=args.dialect, altitude=args.altitude, target_system=args.target_system,
+                                connect_timeout=args.connect_timeout, telemetry_timeout=args.telemetry_timeout,
+                                arm_timeout=args.arm_timeout, now=time.monotonic())
+    try:
+        link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
+    except OSError as e:
+        raise ValueError(f"--connect {args.connect}: {e}") from None
+    with link:
+        if not args.quiet:
+            print(f"identify: on {args.connect} as {pilot.SYSTEM_ID}/{pilot.COMPONENT_ID}, base profile {base.name!r}, "
+                  f"writing {out}", file=sys.stderr, flush=True)
+        return identify.identify(ident, link, out, name, quiet=args.quiet)
+
+
 def cmd_demo(args) -> int:
     from . import demo   # the composition: runs plant, companion and pilot as processes
 
@@ -204,6 +231,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario t = 0 at OFFBOARD confirmed (default) or at the vehicle's boot (t = time_boot_ms)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
     f.set_defaults(func=cmd_fly)
+
+    i = sub.add_parser("identify", help="a vehicle profile from the autopilot's parameters and a short, bounded "
+                       "manoeuvre (hover, body-rate doublets), written as a profile TOML")
+    i.add_argument("--connect", default=DEFAULT_FLY_CONNECT,
+                   help=f"pymavlink-style link to the vehicle (default {DEFAULT_FLY_CONNECT}; an ArduPilot SITL's "
+                   "udpclient output: udpin:127.0.0.1:PORT)")
+    i.add_argument("--base-profile", required=True,
+                   help="built-in profile or TOML file: mass, inertia, noise, gains, poles, and whatever is neither "
+                   "published nor identified")
+    i.add_argument("--out", required=True, help="the profile TOML to write")
+    i.add_argument("--name", help="the written profile's name (default: the file's stem)")
+    i.add_argument("--dialect", choices=("auto", "ardupilot", "px4"), default="auto",
+                   help="which parameters to read and how to fly (default auto: from the HEARTBEAT)")
+    i.add_argument("--altitude", type=_seconds, default=5.0, metavar="M",
+                   help="ArduPilot: NAV_TAKEOFF altitude, m (default 5); PX4: the pre-roll's hold altitude")
+    i.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
+    i.add_argument("--connect-timeout", type=_seconds, default=10.0,
+                   help="wall s to wait for the autopilot's HEARTBEAT (default 10)")
+    i.add_argument("--arm-timeout", type=_seconds, default=0.0,
+                   help="wall s to keep asking a vehicle that refuses to arm (ArduPilot before its EKF converged; "
+                   "also the wait for its first LOCAL_POSITION_NED)")
+    i.add_argument("--telemetry-timeout", type=_seconds, default=3.0,
+                   help="wall s of silent telemetry before giving up (default 3)")
+    i.add_argument("--quiet", action="store_true", help="no progress lines")
+    i.set_defaults(func=cmd_identify)
 
     r = sub.add_parser("run", help="the safety companion: a MAVLink bump in the wire between commander and vehicle")
     r.add_argument("--vehicle", default="udpout:127.0.0.1:14560",
