@@ -17,18 +17,48 @@ values with the simulated time and is asked, at physics rate, for the thrust and
   Landed (z = 0) the hold idles the motors: only a setpoint takes the vehicle off.
 * Rate loop, at physics rate with the true body rates: τ = I·Kω·(Ω_cmd − Ω) + Ω × IΩ (design.md §3,
   the gyroscopic term of eq:omega_accel cancelled), so each axis follows Ω̇ = Kω(Ω_cmd − Ω).
+
+ArduCopter GUIDED (``dialect="ardupilot"``), as ArduCopter/mode_guided.cpp and GCS_Mavlink.cpp do it:
+* Attitude targets are taken only in GUIDED, armed and **flying**: started airborne, or after an
+  accepted MAV_CMD_NAV_TAKEOFF once the vehicle has left the ground.  Others are ignored (the node
+  counts them).  Touching the ground again ends "flying": the next flight needs another takeoff.
+* NAV_TAKEOFF (GUIDED, armed, on the ground) climbs at WPNAV_SPEED_UP to the altitude above home
+  and holds position there.  An attitude target arriving while airborne takes over at once (as
+  ModeGuided::set_angle does: the takeoff is abandoned, not finished first).
+* ``thrust``: with GUID_OPTIONS bit 3 it is throttle → the thrust curve, boosted by 1/cos(tilt)
+  when ATC_ANGLE_BOOST is 1 (AC_AttitudeControl_Multi::get_throttle_boosted); without it, a
+  climb-rate demand (thrust − 0.5)·2·WPNAV_SPEED_UP (or _DN below 0.5), tracked by an altitude
+  target that moves at that rate (a P loop on it, a P loop on vertical speed, tilt compensated).
+* GUIDED without a target, and after an invalid one (partial rates, thrust ignored, bad quaternion:
+  ArduCopter's ``mode_guided.init(true)``), holds position (level position + altitude hold).
+* GUID_TIMEOUT without a target: level at the current yaw, climb rate 0 (altitude held), as
+  ModeGuided::angle_control_run; the next target resumes.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
-from mavlink_msgs.attitude import quat_conjugate, quat_multiply, quat_normalize
+from mavlink_msgs.attitude import euler_to_quat, quat_conjugate, quat_multiply, quat_normalize
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.messages import AttitudeTarget
 
+from .params import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST, Params, defaults
+
 HOLD_VZ_GAIN = 2.0       # 1/s: vertical-speed damping of the hover hold
 HOLD_MIN_R33 = 0.5       # don't divide by a tilt beyond 60° when compensating thrust
+# ArduCopter-like position/altitude controller of the plant (chosen, not ArduPilot's PSC_* tuning):
+ALT_P = 2.0              # 1/s: altitude error -> vertical speed
+VZ_P = 4.0               # 1/s: vertical speed error -> vertical acceleration (ζ ≈ 0.7 with ALT_P)
+ALT_LEASH = 1.0          # m: the moving altitude target never runs further than this from the vehicle
+XY_P, XY_D = 1.0, 2.0    # position hold: 1/s², 1/s (critically damped)
+XY_ACC_MAX = 3.0         # m/s²: position hold lean limit (≈ 17°)
+TAKEOFF_DONE = 0.9       # the takeoff is "complete" at this fraction of its altitude
+OFFBOARD_MAX_GAP = 0.5   # s: PX4 wants a setpoint stream faster than 2 Hz
+
+
+def clamp(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else hi if v > hi else v
 
 
 @dataclass(frozen=True)
@@ -90,11 +120,15 @@ def yaw_of(q) -> float:
 class Autopilot:
     """State: armed, custom_mode, the last setpoint and when it came, whether we are holding."""
 
-    def __init__(self, profile, *, setpoint_timeout: float = 0.5, dialect: str = "px4",
-                 airborne: bool = False):
+    def __init__(self, profile, *, setpoint_timeout: float | None = None, dialect: str = "px4",
+                 airborne: bool = False, offboard_warmup: float = 0.0):
         self.profile = profile
         self.dialect = DIALECTS[dialect]
-        self.setpoint_timeout = setpoint_timeout
+        self.ardupilot = dialect == "ardupilot"
+        # The timeout lives in the parameter table (GUID_TIMEOUT / COM_OF_LOSS_T); an explicit
+        # setpoint_timeout sets that parameter's start value.
+        self.params = Params(defaults(dialect, profile, setpoint_timeout))
+        self.offboard_warmup = offboard_warmup
         f = profile.frame
         self.mass, self.gravity, self.inertia = f.mass, f.gravity, f.inertia
         self.rate_gain = profile.rate_gain
@@ -106,14 +140,30 @@ class Autopilot:
         self.custom_mode = self.dialect.offboard_mode if airborne else self.dialect.boot_mode
         self.setpoint: AttitudeTarget | None = None
         self.setpoint_time = -math.inf        # sim time of the last setpoint
+        self.stream_start = -math.inf         # sim time the current setpoint stream began (no gap > 0.5 s)
         self.thrust_n = 0.0                   # newtons of the last setpoint that set thrust
         self.timed_out = False                # a timeout was announced and not yet resolved
         self.hold_yaw: float | None = None
+        # ArduCopter: "flying" (may take attitude targets), the takeoff, and the thrust semantics.
+        self.flying = airborne
+        self.takeoff_z: float | None = None   # NED z of an unfinished NAV_TAKEOFF
+        self._thrust_mode = "newtons"         # "newtons" | "boost" (throttle + angle boost) | "climb"
+        self._climb_vz = 0.0                  # NED vertical speed demanded in "climb" mode
+        self._z_ref: float | None = None      # moving altitude target ("climb", timeout hold); None: capture
+        self._pos_ref: list | None = None     # position-hold target (x, y, z); None: capture
+        self._last_t: float | None = None
         self._refresh()
+
+    @property
+    def setpoint_timeout(self) -> float:
+        if self.ardupilot:
+            return max(0.1, self.params["GUID_TIMEOUT"])   # ModeGuided::get_timeout_ms: at least 100 ms
+        return self.params["COM_OF_LOSS_T"]
 
     def _refresh(self) -> None:
         """Choose the control law once per change of inputs (they change only between ticks), so
         that :meth:`demand`, called every physics step, does no bookkeeping."""
+        self._fixed_thrust = not self.ardupilot or self._thrust_mode == "newtons"   # F = thrust_n, no call
         if not self.armed:
             self._law = "off"
         elif self.following:
@@ -122,6 +172,10 @@ class Autopilot:
             self._rates_cmd = sp.commanded_rates()
             if sp.attitude_valid:      # validate() allows |q| within 1e-3 of 1 (float32 on the wire)
                 self._q_target = quat_normalize(sp.q)
+        elif self.ardupilot and self.offboard and self.timed_out:
+            self._law = "levelclimb"   # GUID_TIMEOUT: level, climb rate 0
+        elif self.ardupilot and self.offboard and (self.flying or self.takeoff_z is not None):
+            self._law = "poshold"      # GUIDED without a target: hold position (and the takeoff)
         else:
             self._law = "hold"
 
@@ -142,28 +196,98 @@ class Autopilot:
         self.armed = want
         if not want:
             self.hold_yaw = None
+            if self.ardupilot:
+                self.flying, self.takeoff_z, self.setpoint = False, None, None
         self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
 
     def set_mode(self, custom_mode: int, t: float) -> tuple[int, str | None]:
-        if self.dialect.is_offboard(custom_mode) and not self._fresh(t):
-            # PX4: "OFFBOARD requires a setpoint stream" (MAVSDK's start() sets one first).
-            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "offboard refused: no recent setpoint"
+        if self.dialect.is_offboard(custom_mode) and not self.ardupilot:
+            # PX4: "OFFBOARD requires a setpoint stream" (MAVSDK's start() sets one first), faster
+            # than 2 Hz and, with offboard_warmup, for that long.  ArduCopter's GUIDED has no such rule.
+            if not self._fresh(t):
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "offboard refused: no recent setpoint"
+            if t - self.stream_start < self.offboard_warmup - 1e-9:
+                return (mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
+                        f"offboard refused: setpoint stream for {max(0.0, t - self.stream_start):.2f} s "
+                        f"< {self.offboard_warmup:g} s")
+        if self.ardupilot and custom_mode != self.custom_mode:
+            # Entering (or leaving) GUIDED starts from a position hold: old targets are void.
+            self.setpoint, self.timed_out, self.takeoff_z = None, False, None
+            self._pos_ref, self.hold_yaw = None, None
         self.custom_mode = custom_mode
         self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
 
+    def takeoff(self, altitude: float, on_ground: bool) -> tuple[int, str | None]:
+        """ArduCopter MAV_CMD_NAV_TAKEOFF (param7 = altitude above home, m): Mode::do_user_takeoff."""
+        if not self.ardupilot:
+            return mavlink.MAV_RESULT_UNSUPPORTED, None
+        if not (self.armed and self.offboard):
+            return mavlink.MAV_RESULT_FAILED, "takeoff refused: needs GUIDED and armed"
+        if not on_ground or self.flying:
+            return mavlink.MAV_RESULT_FAILED, "takeoff refused: already flying"
+        if not (math.isfinite(altitude) and altitude > 0.0):
+            return mavlink.MAV_RESULT_FAILED, f"takeoff refused: altitude {altitude!r} m is not above home"
+        self.takeoff_z = -altitude            # home is the NED origin, on the ground plane
+        self.setpoint, self.timed_out = None, False
+        self._pos_ref, self.hold_yaw = None, None
+        self._refresh()
+        return mavlink.MAV_RESULT_ACCEPTED, f"takeoff to {altitude:g} m"
+
     # -- setpoints ---------------------------------------------------------------------------
+    def refuses_setpoint(self, on_ground: bool) -> str | None:
+        """ArduCopter: why an attitude target is ignored now (not GUIDED, disarmed, not flying), or None."""
+        if not self.ardupilot:
+            return None
+        if not self.offboard:
+            return "not in GUIDED"
+        if not self.armed:
+            return "disarmed"
+        if not self.flying or on_ground:
+            return "not flying (MAV_CMD_NAV_TAKEOFF first)"
+        return None
+
+    def reset_to_hold(self) -> None:
+        """ArduCopter ``mode_guided.init(true)`` after an unusable target: position hold."""
+        if self.ardupilot and self.offboard:
+            self.setpoint, self.timed_out, self.takeoff_z = None, False, None
+            self._pos_ref, self.hold_yaw = None, None
+            self._refresh()
+
     def accept_setpoint(self, sp: AttitudeTarget, t: float) -> str | None:
         """Store a validated setpoint received at sim time t; a message if control resumes."""
+        if t - self.setpoint_time > OFFBOARD_MAX_GAP:
+            self.stream_start = t
         self.setpoint = sp
         self.setpoint_time = t
-        if sp.thrust_valid:
+        if self.ardupilot:
+            self._ardupilot_thrust(sp)
+        elif sp.thrust_valid:
             self.thrust_n = self.profile.thrust_curve.to_newtons(sp.thrust, self.thrust_max)
         resumed = self.timed_out
         self.timed_out = False
         self._refresh()
         return "setpoints resumed: following SET_ATTITUDE_TARGET" if resumed else None
+
+    def _ardupilot_thrust(self, sp: AttitudeTarget) -> None:
+        """GCS_MAVLINK_Copter SET_ATTITUDE_TARGET: throttle (GUID_OPTIONS bit 3) or a climb rate."""
+        self.takeoff_z = None                 # ModeGuided::set_angle: angle control replaces the takeoff
+        if not sp.thrust_valid:               # refused by the node before it gets here
+            return
+        if int(self.params["GUID_OPTIONS"]) & GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST:
+            self.thrust_n = self.profile.thrust_curve.to_newtons(sp.thrust, self.thrust_max)
+            self._thrust_mode = "boost" if self.params["ATC_ANGLE_BOOST"] else "newtons"
+            self._z_ref = None
+            return
+        up = self.params["WPNAV_SPEED_UP"] / 100.0
+        dn = abs(self.params["WPNAV_SPEED_DN"]) / 100.0
+        th = sp.thrust
+        climb = 0.0 if th == 0.5 else (th - 0.5) * 2.0 * (up if th > 0.5 else dn)
+        if self._thrust_mode != "climb":
+            self._z_ref = None                # (re)start the altitude target where the vehicle is
+        self._thrust_mode = "climb"
+        self._climb_vz = -climb               # NED
 
     def _fresh(self, t: float) -> bool:
         return t - self.setpoint_time <= self.setpoint_timeout
@@ -173,17 +297,68 @@ class Autopilot:
         """True while SET_ATTITUDE_TARGET drives the vehicle (else: off, or hover hold)."""
         return self.armed and self.offboard and self.setpoint is not None and not self.timed_out
 
-    def update(self, t: float) -> str | None:
-        """Called once per telemetry tick: detect the setpoint timeout; a message when it fires."""
+    def update(self, t: float, s=None) -> str | None:
+        """Called once per telemetry tick (s: the state): detect the setpoint timeout, move the
+        altitude target, follow the takeoff and landing; a message when something happens."""
+        dt = 0.0 if self._last_t is None else t - self._last_t
+        self._last_t = t
+        msg = None
         if (self.armed and self.offboard and self.setpoint is not None and not self.timed_out
                 and not self._fresh(t)):
             self.timed_out = True
             self.hold_yaw = None
+            self._z_ref = None
             self._refresh()
-            return (f"setpoint timeout ({self.setpoint_timeout:g} s): holding level hover")
-        return None
+            if self.ardupilot:
+                msg = f"GUID_TIMEOUT ({self.setpoint_timeout:g} s): level, holding altitude"
+            else:
+                msg = f"setpoint timeout ({self.setpoint_timeout:g} s): holding level hover"
+        if not self.ardupilot or s is None:
+            return msg
+        on_ground = s[2] >= 0.0
+        if self.takeoff_z is not None:
+            if not on_ground:
+                self.flying = True
+            if s[2] <= TAKEOFF_DONE * self.takeoff_z:
+                alt = -self.takeoff_z
+                self.takeoff_z = None         # done: the position hold keeps the altitude reached
+                if self._pos_ref is not None:
+                    self._pos_ref[2] = -alt
+                msg = f"takeoff complete at {-s[2]:.2f} m"
+        elif self.flying and on_ground and self.armed:
+            self.flying = False               # landed: the next flight needs NAV_TAKEOFF
+            self.setpoint, self.timed_out, self._pos_ref = None, False, None
+            self._refresh()
+            msg = "landed: attitude targets need MAV_CMD_NAV_TAKEOFF again"
+        if self._z_ref is not None and self._law in ("rates", "attitude", "levelclimb"):
+            vz = self._climb_vz if (self._law != "levelclimb" and self._thrust_mode == "climb") else 0.0
+            self._z_ref = clamp(self._z_ref + vz * dt, s[2] - ALT_LEASH, s[2] + ALT_LEASH)
+        return msg
 
     # -- control at physics rate ---------------------------------------------------------
+    def _vertical(self, s, z_ref: float, vz_ff: float) -> float:
+        """Thrust (N) of the altitude/vertical-speed P loops, tilt compensated (NED: z down)."""
+        up = self.params["WPNAV_SPEED_UP"] / 100.0
+        dn = abs(self.params["WPNAV_SPEED_DN"]) / 100.0
+        vz_t = clamp(vz_ff + ALT_P * (z_ref - s[2]), -up, dn)
+        a = VZ_P * (vz_t - s[5])
+        r33 = max(HOLD_MIN_R33, 1.0 - 2.0 * (s[7] * s[7] + s[8] * s[8]))
+        return max(0.0, self.mass * (self.gravity - a) / r33)
+
+    def _thrust(self, s) -> float:
+        mode = self._thrust_mode
+        if mode == "newtons" or not self.ardupilot:
+            return self.thrust_n
+        if mode == "boost":
+            # AC_AttitudeControl_Multi::get_throttle_boosted: throttle / cos(tilt), fading out past 84°.
+            r33 = 1.0 - 2.0 * (s[7] * s[7] + s[8] * s[8])
+            k = clamp(10.0 * r33, 0.0, 1.0) / clamp(r33, 0.1, 1.0)
+            sp = self.setpoint
+            return self.profile.thrust_curve.to_newtons(min(1.0, sp.thrust * k), self.thrust_max)
+        if self._z_ref is None:
+            self._z_ref = s[2]
+        return self._vertical(s, self._z_ref, self._climb_vz)
+
     def demand(self, s) -> tuple[float, tuple[float, float, float]]:
         """(F, τ) demanded for state s, before actuator saturation."""
         law = self._law
@@ -191,16 +366,36 @@ class Autopilot:
             return 0.0, (0.0, 0.0, 0.0)
         rates = (s[10], s[11], s[12])
         if law == "rates":
-            return self.thrust_n, rate_loop(self._rates_cmd, rates, self.inertia, self.rate_gain)
+            F = self.thrust_n if self._fixed_thrust else self._thrust(s)
+            return F, rate_loop(self._rates_cmd, rates, self.inertia, self.rate_gain)
         quat = (s[6], s[7], s[8], s[9])
         if law == "attitude":
             att = attitude_error_rates(quat, self._q_target, self.attitude_gain)
             ff = self._rates_cmd                                          # valid rates: feed-forward
             cmd = (att[0] + ff[0], att[1] + ff[1], att[2] + ff[2])
-            return self.thrust_n, rate_loop(cmd, rates, self.inertia, self.rate_gain)
-        # Level hover hold (no offboard mode, no setpoint yet, or setpoint timeout).
+            F = self.thrust_n if self._fixed_thrust else self._thrust(s)
+            return F, rate_loop(cmd, rates, self.inertia, self.rate_gain)
         if self.hold_yaw is None:
             self.hold_yaw = yaw_of(quat)
+        if law == "levelclimb":
+            if self._z_ref is None:
+                self._z_ref = s[2]
+            cmd = attitude_error_rates(quat, level_quat(self.hold_yaw), self.attitude_gain)
+            return self._vertical(s, self._z_ref, 0.0), rate_loop(cmd, rates, self.inertia, self.rate_gain)
+        if law == "poshold":
+            ref = self._pos_ref
+            if ref is None:
+                ref = self._pos_ref = [s[0], s[1], s[2] if self.takeoff_z is None else self.takeoff_z]
+            elif self.takeoff_z is not None:
+                ref[2] = self.takeoff_z
+            ax = clamp(XY_P * (ref[0] - s[0]) - XY_D * s[3], -XY_ACC_MAX, XY_ACC_MAX)
+            ay = clamp(XY_P * (ref[1] - s[1]) - XY_D * s[4], -XY_ACC_MAX, XY_ACC_MAX)
+            c, sn = math.cos(self.hold_yaw), math.sin(self.hold_yaw)
+            g = self.gravity
+            q_t = euler_to_quat((-ax * sn + ay * c) / g, -(ax * c + ay * sn) / g, self.hold_yaw)
+            cmd = attitude_error_rates(quat, q_t, self.attitude_gain)
+            return self._vertical(s, ref[2], 0.0), rate_loop(cmd, rates, self.inertia, self.rate_gain)
+        # Level hover hold (no offboard mode, no setpoint yet, or setpoint timeout).
         cmd = attitude_error_rates(quat, level_quat(self.hold_yaw), self.attitude_gain)
         if s[2] >= 0.0:
             F = 0.0        # landed: motors at idle, the hold does not take off by itself

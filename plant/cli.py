@@ -76,7 +76,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=_noise, help="'none' or a scale on the profile's noise (default 1)")
     p.add_argument("--physics-hz", type=_positive, default=1000.0)
     p.add_argument("--rate-hz", type=_positive, default=250.0, help="telemetry rate (default 250)")
-    p.add_argument("--setpoint-timeout", type=_positive, default=0.5, help="s of sim time (default 0.5)")
+    p.add_argument("--setpoint-timeout", type=_positive, help="s of sim time without a setpoint before the "
+                   "hold (default: px4 0.5 = COM_OF_LOSS_T; ardupilot GUID_TIMEOUT 3); sets that parameter")
+    p.add_argument("--offboard-warmup", type=float, default=0.0, metavar="S",
+                   help="px4: OFFBOARD engages only after a > 2 Hz setpoint stream of S s (PX4 documents ~1 s; "
+                   "default 0: one recent setpoint)")
     p.add_argument("--truth-log", metavar="FILE.csv")
     p.add_argument("--duration", type=_positive, help="exit after this many simulated seconds")
     p.add_argument("--speed", type=_positive, default=1.0, help="real-time factor (default 1)")
@@ -102,10 +106,13 @@ def build(args):
     noise = args.noise if args.noise is not None else (scen.noise if scen else 1.0)
     w = scen.wind if scen else None
     wind = Wind(w.force, w.gust, w.gust_tau, seed) if w else Wind(seed=seed)
+    if not (math.isfinite(args.offboard_warmup) and args.offboard_warmup >= 0):
+        raise ValueError(f"--offboard-warmup must be >= 0, got {args.offboard_warmup}")
     if args.rate_hz > args.physics_hz:
         raise ValueError(f"--rate-hz {args.rate_hz} exceeds --physics-hz {args.physics_hz}")
     vehicle = Vehicle(profile, state, physics_hz=args.physics_hz, rate_hz=args.rate_hz, seed=seed,
-                      noise_scale=noise, wind=wind, setpoint_timeout=args.setpoint_timeout, dialect=args.dialect)
+                      noise_scale=noise, wind=wind, setpoint_timeout=args.setpoint_timeout, dialect=args.dialect,
+                      offboard_warmup=args.offboard_warmup)
     return vehicle, scen
 
 
@@ -130,6 +137,10 @@ def main(argv: list[str] | None = None) -> int:
           f"physics {vehicle.physics_hz:g} Hz, telemetry {vehicle.rate_hz:g} Hz, "
           f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, dialect {ap.dialect.name}",
           flush=True)
+    if ap.ardupilot:
+        thr = ("throttle" if int(ap.params["GUID_OPTIONS"]) & 8 else "a climb-rate demand (GUID_OPTIONS bit 3 clear)")
+        print(f"quad-plant: ArduCopter GUIDED: SET_ATTITUDE_TARGET.thrust is {thr}; attitude targets only when "
+              f"flying (NAV_TAKEOFF first from the ground); GUID_TIMEOUT {ap.setpoint_timeout:g} s", flush=True)
     for link in links:
         host, port = link.local_address[:2]
         print(f"quad-plant: link {link.conn} local {host}:{port}", flush=True)

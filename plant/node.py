@@ -4,8 +4,12 @@ It speaks as system 1, component 1 (an autopilot: MAVSDK discovers a vehicle by 
 component 1, /work/shared/peers.md) and sends everything to every link.
 
 Handled: COMMAND_LONG / COMMAND_INT — 400 arm/disarm, 176 DO_SET_MODE, 511 SET_MESSAGE_INTERVAL,
-512 REQUEST_MESSAGE, 520 REQUEST_AUTOPILOT_CAPABILITIES; anything else is ACKed UNSUPPORTED —
-SET_MODE, SET_ATTITUDE_TARGET.  Messages addressed to another system or component are ignored and
+512 REQUEST_MESSAGE, 520 REQUEST_AUTOPILOT_CAPABILITIES, and with the ArduPilot dialect 22
+NAV_TAKEOFF and 410 GET_HOME_POSITION; anything else is ACKed UNSUPPORTED — SET_MODE,
+SET_ATTITUDE_TARGET, PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET (plant/params.py; an
+unknown name gets no answer, as ArduPilot, and is counted).  The ArduPilot dialect also streams
+SIM_STATE (the TRUE state, as ArduPilot SITL does; lat/lon by plant/geo.py), HOME_POSITION and
+GPS_GLOBAL_ORIGIN.  Messages addressed to another system or component are ignored and
 counted.  Bad input (garbage, CRC errors, truncated frames, unknown ids — counted by the link —,
 non-finite or out-of-range fields, invalid type_masks) never stops the plant: it is counted,
 rejected setpoints are never applied, and a rate-limited STATUSTEXT (and a stderr line) says so.
@@ -30,7 +34,10 @@ from dataclasses import dataclass, field
 
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.link import Link, wait_any
-from mavlink_msgs.messages import AttitudeTarget, command_ack, heartbeat, statustext
+from mavlink_msgs.attitude import quat_to_euler
+from mavlink_msgs.messages import AttitudeTarget, command_ack, heartbeat, param_id, param_value, statustext
+
+from . import geo
 
 SYSTEM_ID = 1
 COMPONENT_ID = 1
@@ -47,19 +54,29 @@ MSG_ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 MSG_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 MSG_EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 MSG_AUTOPILOT_VERSION = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+MSG_SIM_STATE = mavlink.MAVLINK_MSG_ID_SIM_STATE
+MSG_HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+MSG_GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 
 # Streams in the order they go out within a tick; LOCAL_POSITION_NED closes a tick's telemetry.
 # Default interval in seconds; None = every tick (--rate-hz); 0 = off until requested.
 STREAMS = (
     (MSG_HEARTBEAT, 1.0),
     (MSG_SYS_STATUS, 1.0),
+    (MSG_HOME_POSITION, 0),
+    (MSG_GPS_GLOBAL_ORIGIN, 0),
     (MSG_EXTENDED_SYS_STATE, 0),
     (MSG_ATTITUDE, None),
     (MSG_ATTITUDE_QUATERNION, None),
+    (MSG_SIM_STATE, 0),
     (MSG_LOCAL_POSITION_NED, None),
 )
+# The ArduPilot dialect's own defaults: SIM_STATE at 50 Hz (SITL's truth), home and origin at 1 Hz.
+ARDUPILOT_STREAMS = {MSG_SIM_STATE: 0.02, MSG_HOME_POSITION: 1.0, MSG_GPS_GLOBAL_ORIGIN: 1.0}
 # How many leading parameters each handled command needs (they must be finite).
 REQUIRED_PARAMS = {400: 1, 176: 2, 511: 2, 512: 1, 520: 0}
+MAV_CMD_NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF               # 22
+MAV_CMD_GET_HOME_POSITION = mavlink.MAV_CMD_GET_HOME_POSITION   # 410
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
 
@@ -68,6 +85,8 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_
 class Counters:
     """What the plant ignored, and why (reported by STATUSTEXT, stderr and SYS_STATUS)."""
     rejected_setpoints: int = 0        # SET_ATTITUDE_TARGET that failed validate(): never applied
+    ignored_setpoints: int = 0         # valid, but the autopilot does not take them now (ArduCopter: not flying)
+    unknown_params: int = 0            # PARAM_* naming no parameter of ours (no answer, as ArduPilot)
     rejected_commands: int = 0         # COMMAND_* with non-finite or meaningless parameters
     foreign: int = 0                   # addressed to another system/component
     stale_setpoints: int = 0           # lockstep: stamped before the tick being answered
@@ -83,7 +102,8 @@ class Counters:
         return (f"bad frames {bad}, truncated {trunc}, rejected setpoints {self.rejected_setpoints}, "
                 f"rejected commands {self.rejected_commands}, for other ids {self.foreign}, "
                 f"stale {self.stale_setpoints}, lockstep timeouts {self.lockstep_timeouts}, "
-                f"unhandled msgs {unh}, handler errors {self.handler_errors}")
+                f"unhandled msgs {unh}, handler errors {self.handler_errors}, "
+                f"ignored setpoints {self.ignored_setpoints}, unknown params {self.unknown_params}")
 
 
 class Node:
@@ -120,11 +140,12 @@ class Node:
             self.send(m)
         print(f"quad-plant t={self.v.t:.3f}: {text}", file=self.log, flush=True)
 
-    def _reject(self, kind: str, reason: str) -> None:
+    def _reject(self, kind: str, reason: str, verb: str = "rejected") -> None:
         now = time.monotonic()
-        if now - self._reject_text_at.get(kind, -1e9) >= REJECT_TEXT_S:
-            self._reject_text_at[kind] = now
-            self.say(mavlink.MAV_SEVERITY_WARNING, f"rejected {kind}: {reason}")
+        key = f"{verb} {kind}"
+        if now - self._reject_text_at.get(key, -1e9) >= REJECT_TEXT_S:
+            self._reject_text_at[key] = now
+            self.say(mavlink.MAV_SEVERITY_WARNING, f"{key}: {reason}")
 
     def report(self, force: bool = False) -> None:
         """The bad-input summary, when it changed, at most every REPORT_S wall seconds."""
@@ -148,6 +169,8 @@ class Node:
     # -- telemetry -----------------------------------------------------------------------
     def _default_ticks(self, mid: int) -> int:
         default = dict(STREAMS)[mid]
+        if self.v.autopilot.ardupilot:
+            default = ARDUPILOT_STREAMS.get(mid, default)
         if default is None:
             return 1
         return max(1, round(default * self.v.rate_hz)) if default > 0 else 0
@@ -184,6 +207,15 @@ class Node:
         if mid == MSG_AUTOPILOT_VERSION:
             return mavlink.MAVLink_autopilot_version_message(CAPABILITIES, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                                              0, 0, 0)
+        if mid == MSG_SIM_STATE:
+            return self._sim_state()
+        if mid == MSG_HOME_POSITION:
+            return mavlink.MAVLink_home_position_message(geo.HOME_LAT_E7, geo.HOME_LON_E7, round(geo.HOME_ALT * 1000),
+                                                         0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                                         ms * 1000)
+        if mid == MSG_GPS_GLOBAL_ORIGIN:
+            return mavlink.MAVLink_gps_global_origin_message(geo.HOME_LAT_E7, geo.HOME_LON_E7,
+                                                             round(geo.HOME_ALT * 1000), ms * 1000)
         if mid in (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED):
             m = self._measurement()
             if mid == MSG_ATTITUDE:
@@ -192,6 +224,31 @@ class Node:
                 return mavlink.MAVLink_attitude_quaternion_message(ms, *m.quat, *m.rates)
             return mavlink.MAVLink_local_position_ned_message(ms, *m.position, *m.velocity)
         return None
+
+    def _sim_state(self):
+        """SIM_STATE from the TRUE state (no noise), as ArduPilot SITL sends it: attitude, body
+        specific force (what an ideal accelerometer reads), body rates, position as lat/lon/alt
+        around geo's home (float degrees and degE7), NED velocity; std_dev 0."""
+        s = self.v.state
+        roll, pitch, yaw = quat_to_euler(s.quat)
+        F = self.v.applied[0]
+        m, g = self.v.profile.frame.mass, self.v.profile.frame.gravity
+        w, x, y, z = s.quat
+        # R^T columns: body axes of a world vector v are (R^T v).
+        R = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+             (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+             (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+        if self.v.on_ground:
+            fw = (0.0, 0.0, -g)                     # the ground carries the weight
+            acc = tuple(R[0][i] * fw[0] + R[1][i] * fw[1] + R[2][i] * fw[2] for i in range(3))
+        else:
+            fe = self.v.wind.current()
+            acc = tuple((R[0][i] * fe[0] + R[1][i] * fe[1] + R[2][i] * fe[2]) / m for i in range(3))
+            acc = (acc[0], acc[1], acc[2] - F / m)
+        lat, lon, alt = geo.ned_to_lla(s.x, s.y, s.z)
+        return mavlink.MAVLink_sim_state_message(
+            s.qw, s.qx, s.qy, s.qz, roll, pitch, yaw, acc[0], acc[1], acc[2], s.p, s.q, s.r,
+            lat, lon, alt, 0.0, 0.0, s.vx, s.vy, s.vz, round(lat * 1e7), round(lon * 1e7))
 
     def _measurement(self):
         # One noisy measurement per tick, shared by the tick's messages (drawn once: deterministic).
@@ -215,7 +272,7 @@ class Node:
 
     def resend_tick(self) -> None:
         """Lockstep: the waiting tick's telemetry again (same values, same stamps)."""
-        for mid in (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED):
+        for mid in (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_SIM_STATE, MSG_LOCAL_POSITION_NED):
             if self.intervals[mid]:
                 self.send(self.build(mid))
 
@@ -251,15 +308,27 @@ class Node:
             if not self._for_us(msg):
                 return None
             sp = AttitudeTarget.from_msg(msg)
-            why = sp.validate(all_or_no_rates=self.v.autopilot.dialect.name == "ardupilot")
+            ap = self.v.autopilot
+            why = sp.validate(all_or_no_rates=ap.ardupilot)
+            if ap.ardupilot and why is None and not sp.thrust_valid:
+                why = f"type_mask {sp.type_mask}: thrust ignored (ArduCopter needs it)"
             if why is not None:
                 self.counters.rejected_setpoints += 1
+                if ap.ardupilot and ap.following and any(k in why for k in ("all three", "thrust ignored",
+                                                                            "quaternion")):
+                    # GCS_MAVLINK_Copter: mode_guided.init(true), i.e. a position hold.
+                    ap.reset_to_hold()
+                    why += "; GUIDED holds position"
                 self._reject("setpoint", why)
                 return None
             return sp
         if t in ("COMMAND_LONG", "COMMAND_INT"):
             if self._for_us(msg):
                 self._command(msg)
+            return None
+        if t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            if self._for_us(msg):
+                self._param(t, msg)
             return None
         if t == "SET_MODE":
             if msg.target_system in (0, SYSTEM_ID):
@@ -270,6 +339,37 @@ class Node:
         if t != "HEARTBEAT":
             self.counters.unhandled[t] = self.counters.unhandled.get(t, 0) + 1
         return None
+
+    def _param_value(self, name: str) -> None:
+        P = self.v.autopilot.params
+        self.send(param_value(name, P.wire_value(name), P.index(name), len(P), P.types[name]))
+
+    def _param(self, kind: str, msg) -> None:
+        """The parameter protocol: list → every PARAM_VALUE; read by name or index; set → the new
+        value.  Unknown names (and indices) get no answer, as ArduPilot; counted."""
+        P = self.v.autopilot.params
+        if kind == "PARAM_REQUEST_LIST":
+            for name in P.names:
+                self._param_value(name)
+            return
+        if kind == "PARAM_REQUEST_READ" and msg.param_index >= 0:
+            if msg.param_index < len(P):
+                self._param_value(P.names[msg.param_index])
+            else:
+                self.counters.unknown_params += 1
+            return
+        name = param_id(msg)
+        if name not in P.values:
+            self.counters.unknown_params += 1
+            return
+        if kind == "PARAM_SET":
+            why = P.set_from_wire(name, float(msg.param_value))
+            if why:
+                self.counters.rejected_commands += 1
+                self._reject("param", why)
+                return
+            self.say(mavlink.MAV_SEVERITY_INFO, f"param {name} = {P[name]:g}")
+        self._param_value(name)
 
     def _ack(self, command: int, result: int, src_sys: int, src_comp: int) -> None:
         self.send(command_ack(command, result, src_sys, src_comp))
@@ -287,6 +387,19 @@ class Node:
     def _command(self, msg) -> None:
         cmd = msg.command
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        ap = self.v.autopilot
+        if cmd == MAV_CMD_NAV_TAKEOFF and ap.ardupilot:
+            alt = msg.param7 if msg.get_type() == "COMMAND_LONG" else msg.z     # param7 = altitude, m
+            result, why = ap.takeoff(float(alt), self.v.on_ground)
+            self._ack(cmd, result, src_sys, src_comp)
+            if why:
+                self.say(mavlink.MAV_SEVERITY_INFO if result == mavlink.MAV_RESULT_ACCEPTED
+                         else mavlink.MAV_SEVERITY_WARNING, why)
+            return
+        if cmd == MAV_CMD_GET_HOME_POSITION and ap.ardupilot:
+            self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED, src_sys, src_comp)
+            self.send(self.build(MSG_HOME_POSITION))
+            return
         raw = (msg.param1, msg.param2, msg.param3, msg.param4)
         # MAVLink lets a sender leave a parameter unused as NaN (MAVSDK does: REQUEST_MESSAGE p2..p7,
         # ARM p2...): NaN in a parameter a command needs is an error, elsewhere it means "default".
@@ -298,7 +411,6 @@ class Node:
             self._reject("command", f"command {cmd} with non-finite {bad}")
             return
         p = tuple(v if math.isfinite(v) else 0.0 for v in raw)
-        ap = self.v.autopilot
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 self.counters.rejected_commands += 1
@@ -338,10 +450,16 @@ class Node:
     def _tick(self) -> None:
         msg = self.v.advance_tick()
         if msg:
-            self.say(mavlink.MAV_SEVERITY_WARNING if "timeout" in msg else mavlink.MAV_SEVERITY_INFO, msg)
+            self.say(mavlink.MAV_SEVERITY_WARNING if "TIMEOUT" in msg.upper() else mavlink.MAV_SEVERITY_INFO, msg)
         self.publish_tick()
 
     def _apply(self, sp: AttitudeTarget) -> None:
+        why = self.v.autopilot.refuses_setpoint(self.v.on_ground)
+        if why is not None:
+            # ArduCopter drops an attitude target it cannot use now, silently; we count it and say so.
+            self.counters.ignored_setpoints += 1
+            self._reject("setpoint", why, verb="ignored")
+            return
         msg = self.v.autopilot.accept_setpoint(sp, self.v.t)
         if msg:
             self.say(mavlink.MAV_SEVERITY_INFO, msg)

@@ -21,7 +21,8 @@ NAN = float("nan")
 class Vehicle:
     def __init__(self, profile, initial: dynamics.State, *, physics_hz: float = 1000.0,
                  rate_hz: float = 250.0, seed: int = 1, noise_scale: float = 1.0, wind: Wind | None = None,
-                 setpoint_timeout: float = 0.5, dialect: str = "px4", airborne: bool | None = None):
+                 setpoint_timeout: float | None = None, dialect: str = "px4", airborne: bool | None = None,
+                 offboard_warmup: float = 0.0):
         if not physics_hz > 0 or not rate_hz > 0 or rate_hz > physics_hz:
             raise ValueError(f"need 0 < rate_hz ({rate_hz}) <= physics_hz ({physics_hz})")
         self.profile = profile
@@ -36,7 +37,7 @@ class Vehicle:
         if airborne is None:
             airborne = self.state.z < 0.0
         self.autopilot = Autopilot(profile, setpoint_timeout=setpoint_timeout, dialect=dialect,
-                                   airborne=airborne)
+                                   airborne=airborne, offboard_warmup=offboard_warmup)
         self.sensors = Sensors(profile.noise.scaled(noise_scale), seed)
         self.wind = wind or Wind()
         self.steps = 0
@@ -78,7 +79,7 @@ class Vehicle:
         s = self.state
         if not all(math.isfinite(v) for v in s):
             raise FloatingPointError(f"state is not finite at t={self.t}: {s}")
-        return self.autopilot.update(self.t)
+        return self.autopilot.update(self.t, s)
 
     def last_command(self) -> tuple[float, float, float, float]:
         sp = self.autopilot.setpoint
