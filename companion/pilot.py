@@ -166,6 +166,7 @@ class Pilot:
         self.guid_options: int | None = None   # ArduPilot's, as its PARAM_VALUE said
         self.arm_timeout = arm_timeout         # wall s during which a refused arming is asked again
         self._unpaired = 0
+        self._ticked = False                   # a complete telemetry tick has been seen
         self._takeoff_alt = 0.0
         self.t = 0.0                      # scenario time of the last answered tick
         self._events = list(scenario.events)
@@ -321,9 +322,13 @@ class Pilot:
             ms, confirmed = self._pending
             self._pending = None
             self._last_tick_wall = now
+            self._ticked = True
             if self.px4 or self.phase in (FLYING, DONE):
                 self._answer(ms, confirmed, now, out)
-        elif now - self._last_tick_wall > self.telemetry_timeout:
+        elif now - self._last_tick_wall > (self.telemetry_timeout if self._ticked else
+                                           max(self.telemetry_timeout, self.connect_timeout)):
+            # (Before the first tick the vehicle may simply not have a position yet: ArduPilot sends
+            # no LOCAL_POSITION_NED until its EKF has one, up to a minute after boot.)
             self._fail(f"telemetry lost: no ATTITUDE + LOCAL_POSITION_NED tick from system "
                        f"{self.target_system} for {now - self._last_tick_wall:.1f} s")
             return out
@@ -496,6 +501,12 @@ class Pilot:
                 return
             self._cmd = None
             if res != ACCEPTED:
+                if now < self._start + self.arm_timeout:
+                    # ArduCopter refuses a takeoff it cannot start yet (e.g. disarmed again by its
+                    # idle timeout): within the arm timeout, arm and try again.
+                    self._note("info", f"NAV_TAKEOFF refused ({result_name(res) if res >= 0 else 'no ACK'}): again")
+                    self.phase = AP_ARM
+                    return
                 self._fail(f"NAV_TAKEOFF refused: COMMAND_ACK {result_name(res)}" if res >= 0 else
                            f"NAV_TAKEOFF: no COMMAND_ACK after {ARM_TRIES} tries")
                 return

@@ -123,7 +123,14 @@ def fly(barriers: BarrierSet, initial: dynamics.State, segments, duration: float
 
 
 def barrier_set(kinds) -> BarrierSet:
-    return BarrierSet(PROFILE, tuple(CFG[k] for k in kinds))
+    """Exactly the drawn barriers.  The companion's implied lateral velocity barrier (QS_LV_AUTO) is
+    off here: it has its own test (test_implied_velocity.py), and with its poles of 10 1/s its
+    sampled-data error is the largest — a counterexample hypothesis found, position alone with the
+    implied ±1.8 m/s: min h_LV −4.9e-3, −2.3e-3, −1.0e-3, −3.9e-4 at 1, 2, 4, 8 kHz control, i.e.
+    first order in the control period, no QP infeasible before it (README, "The control law")."""
+    bs = BarrierSet(PROFILE, tuple(CFG[k] for k in kinds))
+    assert bs.set_param("QS_LV_AUTO", 0.0) is None
+    return bs
 
 
 def chains_at(barriers: BarrierSet, state: VehicleState, F: float) -> dict[str, tuple[float, ...]]:

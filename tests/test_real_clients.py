@@ -112,7 +112,7 @@ def start_companion(procs: ProcGroup, scenario: Path, vehicle_port: int, command
 
 def companion_counters(procs: ProcGroup) -> dict[str, int]:
     """The newest periodic '[companion] safe sent N, nominal N, intervened N, infeasible N, ...' line."""
-    lines = [l for l in procs["companion"].stdout().splitlines() if l.startswith("[companion]")]
+    lines = [l for l in procs["companion"].stdout().splitlines() if l.startswith("[companion] safe sent")]
     assert lines, procs["companion"].stdout()
     return {k.replace(" ", "_"): int(v) for v, k in
             [(m.group(2), m.group(1)) for m in re.finditer(r"(safe sent|nominal|intervened|infeasible) (\d+)", lines[-1])]}

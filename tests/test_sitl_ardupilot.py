@@ -4,7 +4,7 @@ Set ``ARDUPILOT_SITL`` to an ``arducopter`` SITL binary (and optionally ``ARDUPI
 to a parameter file; by default ``Tools/autotest/default_params/copter.parm`` next to the build).
 CI has no SITL: there the test is skipped and says why.
 
-The stack: ``arducopter --model quad --speedup 5 --serial0 udpclient:…`` → ``safety-companion run
+The stack: ``arducopter --model quad --speedup 2 --serial0 udpclient:…`` → ``safety-companion run
 --profile arducopter-sitl`` → ``safety-companion fly`` (ArduPilot sequence: GUID_OPTIONS bit 3,
 GUIDED, arm — retried until the EKF lets it —, NAV_TAKEOFF, then attitude targets).  The reference
 sweeps ±6 m north through a ±3 m lateral position barrier.  The truth is SITL's SIM_STATE (its
@@ -33,6 +33,9 @@ LIMIT = 3.0            # m, lateral position barrier (x and y)
 # the estimate to the centimetre and on the truth to the EKF's error plus that mismatch.  Measured
 # (ArduCopter V4.8.0-dev, speedup 5): 5 cm over the limit on SIM_STATE while the EKF said 2 cm.
 TOL = 0.15             # m
+# Real time ×2: at ×5 a loaded 2-core machine starved the Python processes (the pilot fell 0.1 s wall
+# behind = 0.5 s of vehicle time, the companion's commander timeout) in 2 of 5 runs.
+SPEEDUP = "2"
 EARTH_R = 6378137.0
 
 SCENARIO = """
@@ -84,7 +87,7 @@ def ned(lat_e7: int, lon_e7: int, alt: float, origin) -> tuple[float, float, flo
 def stack(tmp_path):
     pv, pc, pg = free_udp_port(), free_udp_port(), free_udp_port()
     (tmp_path / "scenario.toml").write_text(SCENARIO)
-    sitl = [SITL, "--model", "quad", "--speedup", "5", "-I0", "-w", "--serial0", f"udpclient:127.0.0.1:{pv}"]
+    sitl = [SITL, "--model", "quad", "--speedup", SPEEDUP, "-I0", "-w", "--serial0", f"udpclient:127.0.0.1:{pv}"]
     d = defaults_file()
     if d:
         sitl += ["--defaults", d]
@@ -107,10 +110,10 @@ def stack(tmp_path):
 def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_truth(stack):
     tmp, gcs, pc, procs = stack
     fly = procs.start("fly", [sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}",
-                              "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "120",
-                              "--connect-timeout", "60", "--telemetry-timeout", "10"], merged=False)
+                              "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "180",
+                              "--connect-timeout", "120", "--telemetry-timeout", "10"], merged=False)
     origin, truth, asked, texts = None, [], 0.0, []
-    deadline = time.monotonic() + 240
+    deadline = time.monotonic() + 300
     while fly.alive() and time.monotonic() < deadline:
         if time.monotonic() > asked:                 # SIM_STATE at 50 Hz, asked through the companion
             asked = time.monotonic() + 5.0
