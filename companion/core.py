@@ -37,6 +37,7 @@ from .estimator import StateEstimator
 from .nominal import RateCommand, nominal_command
 from .safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certify, estimation_margins
 from .state import Model, VehicleState
+from .thrust import thrust_command, thrust_force
 
 VEHICLE, GROUND = "vehicle", "ground"
 BYPASS_SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
@@ -104,6 +105,7 @@ class CompanionCore:
         self.dialect: str | None = None
         self.thrust_ok: bool | None = None     # None: not known yet (ArduPilot: GUID_OPTIONS pending)
         self._next_guid_query = 0.0
+        self._angle_boost = True                # ArduPilot's ATC_ANGLE_BOOST, as its PARAM_VALUE said
         self.engaged = False                  # a commander has sent nominals: we command the vehicle
         self.hold: str | None = None          # None | "commander" | "telemetry"
         self._hold_ref: tuple | None = None   # (position, yaw) held by the braking hold
@@ -183,6 +185,9 @@ class CompanionCore:
             return out
         if mtype == "PARAM_VALUE" and self.dialect == "ardupilot" and param_id(msg) == "GUID_OPTIONS":
             return out + self._on_guid_options(int(msg.param_value))
+        if mtype == "PARAM_VALUE" and self.dialect == "ardupilot" and param_id(msg) == "ATC_ANGLE_BOOST":
+            self._angle_boost = bool(int(msg.param_value))
+            return out
         if mtype == "ATTITUDE":
             t = msg.time_boot_ms / 1000.0
             if self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
@@ -203,6 +208,11 @@ class CompanionCore:
                     out += self._on_tick(t, now)
         return out
 
+    @property
+    def angle_boost(self) -> bool:
+        """ArduCopter boosts the thrust it is given by 1/cos(tilt) (ATC_ANGLE_BOOST, default on)."""
+        return self.dialect == "ardupilot" and self._angle_boost
+
     def _on_dialect(self, now: float) -> list[Out]:
         if self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
             self.dialect, self.thrust_ok = "ardupilot", None
@@ -219,9 +229,9 @@ class CompanionCore:
         name = "PX4 (OFFBOARD)" if self.dialect == "px4" else f"autopilot type {self.autopilot}"
         return self._say(mavlink.MAV_SEVERITY_INFO, f"vehicle is {name}")
 
-    def _guid_query(self) -> Out:
-        return Out(VEHICLE, msg=mavlink.MAVLink_param_request_read_message(
-            self.system_id, COMP_AUTOPILOT, b"GUID_OPTIONS", -1))
+    def _guid_query(self) -> list[Out]:
+        return [Out(VEHICLE, msg=mavlink.MAVLink_param_request_read_message(self.system_id, COMP_AUTOPILOT, name, -1))
+                for name in (b"GUID_OPTIONS", b"ATC_ANGLE_BOOST")]
 
     def _on_guid_options(self, value: int) -> list[Out]:
         if value & 8:
@@ -294,10 +304,11 @@ class CompanionCore:
     def _send_safe(self, safe: RateCommand, rec: FilterRecord, t: float, now: float) -> list[Out]:
         self.last_record = rec
         self.new_records.append((rec, self.hold or "", self.filter.state))
-        thrust = self.profile.thrust_curve.to_normalized(safe.F, self.profile.actuator.thrust_max)
+        R33 = self.filter.state.R[2][2] if self.filter.state is not None else 1.0
+        thrust = thrust_command(safe.F, R33, self.profile, self.angle_boost)
         sp = AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=int(round(t * 1000)),
                                          target_system=self.system_id, target_component=COMP_AUTOPILOT)
-        self.estimator.command_sent(self.profile.thrust_curve.to_newtons(thrust, self.profile.actuator.thrust_max),
+        self.estimator.command_sent(thrust_force(thrust, R33, self.profile, self.angle_boost),
                                     (safe.p, safe.q, safe.r))
         self.counters.safe_sent += 1
         out = [Out(VEHICLE, msg=sp.to_msg())]
@@ -361,7 +372,8 @@ class CompanionCore:
             self.counters.refused_setpoint += 1
             return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused setpoint: {why}", key="setpoint", now=now)
         self.counters.nominal += 1
-        F = self.profile.thrust_curve.to_newtons(sp.thrust, self.profile.actuator.thrust_max)
+        R33 = self.filter.state.R[2][2] if self.filter.state is not None else 1.0
+        F = thrust_force(sp.thrust, R33, self.profile, self.angle_boost)
         nominal = RateCommand(F, *sp.rates)
         stamp = sp.time_boot_ms / 1000.0
         self._nominal_stamp = stamp
@@ -414,7 +426,7 @@ class CompanionCore:
         out: list[Out] = []
         if self.dialect == "ardupilot" and not self.thrust_ok and now >= self._next_guid_query:
             self._next_guid_query = now + 2.0
-            out.append(self._guid_query())
+            out += self._guid_query()
         if now >= self._next_hb:
             self._next_hb = now + HEARTBEAT_PERIOD
             hb = heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,

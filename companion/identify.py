@@ -3,9 +3,10 @@
 1. **Parameters first** (PARAM_REQUEST_READ to component 1, each name asked up to ``PARAM_TRIES`` times
    ``RETRY_S`` wall s apart; an unknown name gets no answer on ArduPilot, so silence = not published):
    ArduPilot ``MOT_THST_HOVER``, ``MOT_THST_EXPO``, ``ATC_INPUT_TC``, ``ATC_RAT_RLL_P`` / ``PIT_P`` / ``YAW_P``;
-   PX4 ``MPC_THR_HOVER``, ``THR_MDL_FAC``.  With the base profile's mass, the hover throttle t_h and the curve's
-   expo e give the total thrust at full throttle, F_max = m g / ((1 − e) t_h + e t_h²) (the same curve on both:
-   ArduPilot's MOT_THST_EXPO, PX4's THR_MDL_FAC), written into ``[actuator]`` (``rotors``: F_max / 4 per rotor);
+   PX4 ``MPC_THR_HOVER``, ``THR_MDL_FAC``.  Both autopilots invert their motors' thrust curve with the
+   latter (so a SET_ATTITUDE_TARGET's thrust is linear in force): with the base profile's mass, the hover
+   throttle t_h gives the total thrust at full throttle, F_max = m g / t_h, written into ``[actuator]``
+   (``rotors``: F_max / 4 per rotor) with a linear ``[thrust_curve]``;
    ``ATC_INPUT_TC`` becomes ``[attitude_loop].gain`` = 1 / ATC_INPUT_TC; the rate P gains go in ``source``.
 2. **A short, bounded manoeuvre** for what is not published.  Airborne the way ``fly`` gets there
    (:class:`~companion.pilot.Pilot`'s sequences are reused as they are: PX4 setpoints → arm → OFFBOARD;
@@ -49,6 +50,7 @@ from mavlink_msgs.scenario import Initial, Reference, Scenario
 
 from . import pilot as pilot_mod
 from .nominal import nominal_command
+from .thrust import thrust_command
 from .pilot import AUTOPILOT_COMPONENT, DONE, FLYING, Pilot
 
 PARAMS = {
@@ -373,7 +375,7 @@ class Identifier(Pilot):
         rates = (cmd.p, cmd.q, cmd.r)
         if step is not None and step[0] is not None:
             rates = tuple(step[1] * STEP_RATE if i == step[0] else 0.0 for i in range(3))
-        thrust = self.profile.thrust_curve.to_normalized(cmd.F, self.profile.actuator.thrust_max)
+        thrust = thrust_command(cmd.F, s.R[2][2], self.profile, angle_boost=not self.px4)
         sp = AttitudeTarget.rates_thrust(*rates, thrust, time_boot_ms=ms, target_system=self.target_system,
                                          target_component=AUTOPILOT_COMPONENT).to_msg()
         out.append(sp)
@@ -490,17 +492,17 @@ def derive_from_params(base: Profile, dialect: str, params: dict[str, float]) ->
     """What the published parameters give (keys: hover, expo, thrust_max, attitude_gain), with their sources."""
     out: dict = {"sources": []}
     hp, ep = HOVER_PARAM[dialect], EXPO_PARAM[dialect]
-    expo = base.thrust_curve.expo if base.thrust_curve.kind == "expo" else 0.0
-    if ep in params and 0.0 <= params[ep] < 1.0:
-        expo = params[ep]
-        out["expo"] = expo
-        out["sources"].append(f"thrust curve expo {expo:g} from {ep}")
+    # Both autopilots invert their motors' thrust curve with this parameter (ArduPilot
+    # AP_MotorsMulticopter::apply_thrust_curve_and_volt_scaling, PX4's THR_MDL_FAC), so the thrust a
+    # SET_ATTITUDE_TARGET carries is linear in force: the curve is recorded, not applied.
+    if ep in params:
+        out["sources"].append(f"motor curve {ep} {params[ep]:g} (inverted by the autopilot: thrust is linear)")
     if hp in params and 0.0 < params[hp] < 1.0:
         out["hover"] = params[hp]
-        out["expo"] = expo
-        out["thrust_max"] = thrust_max_from_hover(base.frame.mass, base.frame.gravity, params[hp], expo)
-        out["sources"].append(f"thrust at full throttle {out['thrust_max']:.2f} N = m g / ((1-e) t_h + e t_h^2) "
-                              f"from {hp} {params[hp]:g}, expo {expo:g} and the base mass {base.frame.mass:g} kg")
+        out["expo"] = 0.0
+        out["thrust_max"] = thrust_max_from_hover(base.frame.mass, base.frame.gravity, params[hp], 0.0)
+        out["sources"].append(f"thrust at full throttle {out['thrust_max']:.2f} N = m g / t_h "
+                              f"from {hp} {params[hp]:g} and the base mass {base.frame.mass:g} kg")
     tc = params.get("ATC_INPUT_TC")
     if dialect == "ardupilot" and tc is not None and tc > 0:
         out["attitude_gain"] = 1.0 / tc

@@ -56,6 +56,7 @@ from mavlink_msgs.profile import Profile
 from mavlink_msgs.scenario import Scenario
 
 from .nominal import nominal_command
+from .thrust import thrust_command
 from .state import Model, VehicleState
 
 SYSTEM_ID, COMPONENT_ID = 245, 190        # MAVSDK's ids on the wire (peers.md)
@@ -555,7 +556,8 @@ class Pilot:
         s = self._state()
         cmd = nominal_command(s, r_d, v_d, a_d, yaw_d, self.profile.control, self.model,
                               self.profile.actuator.thrust_max)
-        thrust = self.profile.thrust_curve.to_normalized(cmd.F, self.profile.actuator.thrust_max)
+        # ArduCopter boosts thrust by 1/cos(tilt) (ATC_ANGLE_BOOST, its default): send F·R33's worth.
+        thrust = thrust_command(cmd.F, s.R[2][2], self.profile, angle_boost=not self.px4)
         sp = AttitudeTarget.rates_thrust(cmd.p, cmd.q, cmd.r, thrust, time_boot_ms=ms,
                                          target_system=self.target_system,
                                          target_component=AUTOPILOT_COMPONENT).to_msg()

@@ -72,10 +72,11 @@ def test_derive_from_ardupilot_params():
     base = load_profile("paper")          # ideal actuators, linear curve, 0.45 kg
     d = ident_mod.derive_from_params(base, "ardupilot", {"MOT_THST_HOVER": 0.39, "MOT_THST_EXPO": 0.65,
                                                          "ATC_INPUT_TC": 0.2, "ATC_RAT_RLL_P": 0.135})
-    assert d["thrust_max"] == pytest.approx(0.45 * 9.81 / (0.35 * 0.39 + 0.65 * 0.39 ** 2))
+    assert d["thrust_max"] == pytest.approx(0.45 * 9.81 / 0.39)           # the autopilot linearises
     assert d["attitude_gain"] == pytest.approx(5.0)
     prof = ident_mod.profile_with(base, d)
-    assert prof.thrust_curve == ThrustCurve("expo", 0.65) and prof.hover_thrust == pytest.approx(0.39)
+    assert prof.thrust_curve == ThrustCurve("linear", 0.0) and prof.hover_thrust == pytest.approx(0.39)
+    assert any("MOT_THST_EXPO 0.65" in s for s in d["sources"])
     assert any("ATC_RAT_RLL_P 0.135" in s for s in d["sources"])
 
 
@@ -223,11 +224,10 @@ def test_identify_px4_plant_recovers_rate_gain_and_thrust(tmp_path):
 @pytest.mark.skipif(not PLANT_PARAMS, reason="this plant has no parameter protocol (GUID_OPTIONS, MOT_THST_*)")
 def test_identify_ardupilot_plant_reads_parameters_and_identifies(tmp_path):
     """Plant: ArduPilot dialect (GUIDED, GUID_OPTIONS set by identify), profile arducopter-sitl (rotors,
-    expo 0.65, hover 0.39, rate gains 11.5 / 11.5 / 3.6).  Base: gains 25 / 25 / 10, 20 N rotors, expo 0.3."""
+    linear thrust, hover 0.39, rate gains 11.5 / 11.5 / 3.6).  Base: gains 25 / 25 / 10, 20 N rotors."""
     base = wrong(tmp_path, "arducopter-sitl",
                  gain=(r"^gain = \[11\.5, 11\.5, 3\.6\].*$", "gain = [25.0, 25.0, 10.0]"),
-                 rotor=(r"^rotor_thrust_max = 31\.3", "rotor_thrust_max = 20.0"),
-                 expo=(r"^expo = 0\.65.*$", "expo = 0.3"),
+                 rotor=(r"^rotor_thrust_max = 18\.86", "rotor_thrust_max = 20.0"),
                  att=(r"^gain = 6\.7.*$", "gain = 3.0"))
     rc, err, out = run_identify(tmp_path, ["--scenario", "hover", "--dialect", "ardupilot",
                                            "--profile", "arducopter-sitl"], base)
@@ -236,12 +236,12 @@ def test_identify_ardupilot_plant_reads_parameters_and_identifies(tmp_path):
     prof, plant_prof = load_profile(str(out)), load_profile("arducopter-sitl")
     for g, want in zip(prof.rate_gain, plant_prof.rate_gain):
         assert g == pytest.approx(want, rel=0.15), err
-    assert prof.thrust_curve == ThrustCurve("expo", 0.65)                     # MOT_THST_EXPO
+    assert prof.thrust_curve == ThrustCurve("linear", 0.0)                    # linearised by the autopilot
     assert prof.actuator.model == "rotors"
     assert prof.actuator.rotor_thrust_max == pytest.approx(plant_prof.actuator.rotor_thrust_max, rel=0.01)
     assert prof.hover_thrust == pytest.approx(plant_prof.hover_thrust, rel=1e-3)   # MOT_THST_HOVER
     assert prof.attitude_gain == pytest.approx(1 / 0.15, rel=1e-3)            # ATC_INPUT_TC
-    for name in ("MOT_THST_HOVER", "MOT_THST_EXPO", "ATC_INPUT_TC"):
+    for name in ("MOT_THST_HOVER", "ATC_INPUT_TC"):
         assert name in prof.source
 
 

@@ -4,7 +4,7 @@ Set ``ARDUPILOT_SITL`` to an ``arducopter`` SITL binary (and optionally ``ARDUPI
 to a parameter file; by default ``Tools/autotest/default_params/copter.parm`` next to the build).
 CI has no SITL: there the test is skipped and says why.
 
-The stack: ``arducopter --model quad --speedup 2 --serial0 udpclient:…`` → ``safety-companion run
+The stack: ``arducopter --model quad --speedup 5 --serial0 udpclient:…`` → ``safety-companion run
 --profile arducopter-sitl`` → ``safety-companion fly`` (ArduPilot sequence: GUID_OPTIONS bit 3,
 GUIDED, arm — retried until the EKF lets it —, NAV_TAKEOFF, then attitude targets).  The reference
 sweeps ±6 m north through a ±3 m lateral position barrier.  The truth is SITL's SIM_STATE (its
@@ -31,11 +31,11 @@ LIMIT = 3.0            # m, lateral position barrier (x and y)
 # Tolerance on SITL's truth: the companion sees ArduPilot's EKF estimate (not the simulator state) and
 # models ArduCopter's rate controller as first order (profile arducopter-sitl), so its barrier holds on
 # the estimate to the centimetre and on the truth to the EKF's error plus that mismatch.  Measured
-# (ArduCopter V4.8.0-dev, speedup 5): 5 cm over the limit on SIM_STATE while the EKF said 2 cm.
+# (ArduCopter V4.8.0-dev, speedup 5): 2.8–5 cm over the limit on SIM_STATE while the EKF said 2 cm.
 TOL = 0.15             # m
 # Real time ×2: at ×5 a loaded 2-core machine starved the Python processes (the pilot fell 0.1 s wall
 # behind = 0.5 s of vehicle time, the companion's commander timeout) in 2 of 5 runs.
-SPEEDUP = "2"
+SPEEDUP = "5"
 EARTH_R = 6378137.0
 
 SCENARIO = """
@@ -110,7 +110,7 @@ def stack(tmp_path):
 def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_truth(stack):
     tmp, gcs, pc, procs = stack
     fly = procs.start("fly", [sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}",
-                              "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "180",
+                              "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "90",
                               "--connect-timeout", "120", "--telemetry-timeout", "10"], merged=False)
     origin, truth, asked, texts = None, [], 0.0, []
     deadline = time.monotonic() + 300
@@ -129,7 +129,7 @@ def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_tru
                 origin = (lat, lon, m.alt)
             truth.append(ned(lat, lon, m.alt, origin))
     assert fly.proc.poll() is not None, f"fly did not finish; its log:\n{fly.stderr()[-2000:]}"
-    assert fly.proc.returncode == 0, f"fly failed:\n{fly.stderr()[-2000:]}"
+    assert fly.proc.returncode == 0, f"fly failed:\n{fly.stderr()[-2000:]}\nSITL said: {texts[-15:]}"
     flying = [p for p in truth if p[2] < -3.0]
     assert len(flying) > 500, f"only {len(flying)} SIM_STATE samples airborne; STATUSTEXT: {texts[-10:]}"
     xmax = max(abs(p[0]) for p in flying)
