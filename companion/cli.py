@@ -85,10 +85,20 @@ def cmd_run(args) -> int:
     proc = process.CompanionProcess(core, args.vehicle, args.commander, gcs,
                                     log=(lambda *a, **k: None) if args.quiet else print, tlog=args.tlog,
                                     records=args.records)
-    # SIGTERM (a supervisor, the demo) stops the loop cleanly: counters said, tlog flushed.
-    signal.signal(signal.SIGTERM, lambda *_: setattr(proc, "running", False))
+    # SIGTERM (a supervisor, the demo) and SIGINT (Ctrl-C) stop the loop cleanly: counters said, tlog
+    # flushed; exit 130 after SIGINT, as a shell expects.  Installed explicitly: a process started in the
+    # background of a non-interactive shell inherits SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt.
+    stopped_by = []
+
+    def stop(signum, _frame):
+        stopped_by.append(signum)
+        proc.running = False
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     proc.run()
-    return 0
+    return 130 if signal.SIGINT in stopped_by else 0
 
 
 def _rate(value: str) -> float | None:
@@ -294,6 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Ctrl-C raises KeyboardInterrupt even when started with SIGINT ignored (the background of a
+    # non-interactive shell, as CI and supervisors start processes).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
