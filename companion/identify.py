@@ -615,21 +615,9 @@ def identify(ident: Identifier, link, out_path: Path, name: str, *, err=sys.stde
                 print(f"identify: warning: {text}", file=err, flush=True)
             elif not quiet and kind != "progress":
                 print(f"identify: {text}", file=err, flush=True)
-    try:
-        while not ident.finished:
-            now = time.monotonic()
-            for rx in link.recv():
-                ident.handle(rx.msg, now)
-            for m in ident.poll(time.monotonic()):
-                link.send(m)
-            flush()
-            if not ident.finished:
-                link.wait(0.05)
-    except KeyboardInterrupt:
-        flush()
+    if not pilot_mod.drive(ident, link, flush):
         print("identify: interrupted; nothing written (the vehicle's setpoint timeout will level it)", file=err)
         return 130
-    flush()
     if ident.failed or ident.result is None:
         print(f"identify: failed ({ident.failed or ident.phase}); nothing written", file=err, flush=True)
         return 1

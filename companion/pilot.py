@@ -577,14 +577,9 @@ class Pilot:
                            "  |e| {:.3f} m".format(self.t, *s.pos, *r_d, err))
 
 
-def fly(pilot: Pilot, link, *, out=sys.stdout, err=sys.stderr, quiet: bool = False) -> int:
-    """Run ``pilot`` over ``link`` (owned by the caller) until it finishes; the exit status."""
-    def flush():
-        for kind, text in pilot.pop_notes():
-            if kind == "warn":
-                print(f"fly: warning: {text}", file=err, flush=True)
-            elif not quiet:
-                print(text if kind == "progress" else f"fly: {text}", file=err, flush=True)
+def drive(pilot: Pilot, link, flush) -> bool:
+    """Feed ``pilot`` (a :class:`Pilot`, or one built on it) what ``link`` receives and send what it
+    returns, until it finishes; ``flush()`` after each turn.  False if interrupted (Ctrl-C)."""
     try:
         while not pilot.finished:
             now = time.monotonic()
@@ -597,9 +592,22 @@ def fly(pilot: Pilot, link, *, out=sys.stdout, err=sys.stderr, quiet: bool = Fal
                 link.wait(0.05)
     except KeyboardInterrupt:
         flush()
+        return False
+    flush()
+    return True
+
+
+def fly(pilot: Pilot, link, *, out=sys.stdout, err=sys.stderr, quiet: bool = False) -> int:
+    """Run ``pilot`` over ``link`` (owned by the caller) until it finishes; the exit status."""
+    def flush():
+        for kind, text in pilot.pop_notes():
+            if kind == "warn":
+                print(f"fly: warning: {text}", file=err, flush=True)
+            elif not quiet:
+                print(text if kind == "progress" else f"fly: {text}", file=err, flush=True)
+    if not drive(pilot, link, flush):
         print(f"\nfly: interrupted\n{pilot.summary()}", file=err, flush=True)
         return 130
-    flush()
     if pilot.failed:
         print(f"fly: error: {pilot.failed}", file=err, flush=True)
     print(pilot.summary(), file=out, flush=True)

@@ -22,7 +22,7 @@ until the next one arrives, dropped as stale after a bound, design §5) and coun
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from mavlink_msgs.profile import Profile
 from mavlink_msgs.scenario import BarrierConfig
