@@ -180,7 +180,7 @@ def cmd_demo(args) -> int:
         demo.demo(_scenarios(args.scenario or ["all"]), Path(args.out), noise=not args.no_noise,
                   realtime=args.realtime, quiet=args.quiet)
     except demo.DemoError as e:
-        print(f"safety-companion demo: {e}", file=sys.stderr)
+        print(f"\nsafety-companion demo: {e}", file=sys.stderr)
         return 1
     return 0
 
@@ -314,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"safety-companion: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("\nsafety-companion: interrupted", file=sys.stderr)
+        print("\nsafety-companion: interrupted (every child process stopped)", file=sys.stderr)
         return 130
 
 
