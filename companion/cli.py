@@ -314,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"safety-companion: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("\nsafety-companion: interrupted (every child process stopped)", file=sys.stderr)
+        print("\nsafety-companion: interrupted", file=sys.stderr)
         return 130
 
 
