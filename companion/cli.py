@@ -201,6 +201,18 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _add_vehicle_session_args(p) -> None:
+    """What an offboard app (fly, identify) needs to reach, arm and keep a vehicle."""
+    p.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
+    p.add_argument("--connect-timeout", type=_seconds, default=10.0,
+                   help="wall s to wait for the autopilot's HEARTBEAT (default 10)")
+    p.add_argument("--telemetry-timeout", type=_seconds, default=3.0,
+                   help="wall s of silent telemetry before giving up (default 3; before the first tick, "
+                   "at least the connect timeout)")
+    p.add_argument("--arm-timeout", type=_seconds, default=0.0,
+                   help="wall s to keep asking a vehicle that refuses to arm (ArduPilot before its EKF converged)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="safety-companion", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -230,13 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "HZ: only ticks >= 1/HZ s of vehicle time apart")
     f.add_argument("--duration", type=_seconds, help="s of scenario time (default: the scenario's)")
     f.add_argument("--profile", help="vehicle profile name or TOML file (default: the scenario's)")
-    f.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
-    f.add_argument("--connect-timeout", type=_seconds, default=10.0,
-                   help="wall s to wait for the autopilot's HEARTBEAT (default 10)")
-    f.add_argument("--telemetry-timeout", type=_seconds, default=3.0,
-                   help="wall s of silent telemetry before giving up (default 3)")
-    f.add_argument("--arm-timeout", type=_seconds, default=0.0,
-                   help="wall s to keep asking a vehicle that refuses to arm (ArduPilot before its EKF converged)")
+    _add_vehicle_session_args(f)
     f.add_argument("--clock", choices=("offboard", "vehicle"), default="offboard",
                    help="scenario t = 0 at OFFBOARD confirmed (default) or at the vehicle's boot (t = time_boot_ms)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -256,14 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="which parameters to read and how to fly (default auto: from the HEARTBEAT)")
     i.add_argument("--altitude", type=_seconds, default=5.0, metavar="M",
                    help="ArduPilot: NAV_TAKEOFF altitude, m (default 5); PX4: the pre-roll's hold altitude")
-    i.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
-    i.add_argument("--connect-timeout", type=_seconds, default=10.0,
-                   help="wall s to wait for the autopilot's HEARTBEAT (default 10)")
-    i.add_argument("--arm-timeout", type=_seconds, default=0.0,
-                   help="wall s to keep asking a vehicle that refuses to arm (ArduPilot before its EKF converged; "
-                   "also the wait for its first LOCAL_POSITION_NED)")
-    i.add_argument("--telemetry-timeout", type=_seconds, default=3.0,
-                   help="wall s of silent telemetry before giving up (default 3)")
+    _add_vehicle_session_args(i)
     i.add_argument("--quiet", action="store_true", help="no progress lines")
     i.set_defaults(func=cmd_identify)
 
