@@ -42,7 +42,7 @@ def _scenarios(names: list[str]) -> list[str]:
 
 
 def cmd_sim(args) -> int:
-    from . import sim   # the composition: imports plant
+    from .tools import sim   # the composition: imports plant
 
     for name in _scenarios(args.scenario):
         scn = load_scenario(name)
@@ -65,7 +65,7 @@ def cmd_sim(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from . import process   # the companion's flight path: never imports plant
+    from .runtime import process   # the companion's flight path: never imports plant
 
     cfg, barrier_cfgs = process.load_config(args.config)
     if args.scenario:
@@ -126,7 +126,7 @@ def _seconds(value: str) -> float:
 def cmd_fly(args) -> int:
     from mavlink_msgs.link import Link
 
-    from . import pilot   # the offboard app: nominal cascade over MAVLink, no barriers
+    from .tools import pilot   # the offboard app: nominal cascade over MAVLink, no barriers
 
     scn = load_scenario(args.scenario)
     profile = load_profile(args.profile or scn.profile)
@@ -150,7 +150,9 @@ def cmd_fly(args) -> int:
 def cmd_identify(args) -> int:
     from mavlink_msgs.link import Link
 
-    from . import identify, pilot
+    from .tools import identify
+
+    from .tools import pilot
 
     base = load_profile(args.base_profile)
     out = Path(args.out)
@@ -174,7 +176,7 @@ def cmd_identify(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from . import demo   # the composition: runs plant, companion and pilot as processes
+    from .tools import demo   # the composition: runs plant, companion and pilot as processes
 
     try:
         demo.demo(_scenarios(args.scenario or ["all"]), Path(args.out), noise=not args.no_noise,
@@ -186,7 +188,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from . import report
+    from .tools import report
 
     for s in report.report_all(Path(args.path)):
         print(report.format_run(s) + "\n")
@@ -194,7 +196,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from . import bench   # the composition: imports plant, runs processes
+    from .tools import bench   # the composition: imports plant, runs processes
 
     args.argv = sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "bench" else []
     bench.run(args)
@@ -296,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("path")
     rp.set_defaults(func=cmd_report)
 
-    from .bench import add_parser as _bench_parser
+    from .tools.bench import add_parser as _bench_parser
     _bench_parser(sub)
     sub.choices["bench"].set_defaults(func=cmd_bench)
     return p

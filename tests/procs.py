@@ -18,7 +18,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from companion.demo import free_port as free_udp_port
+from companion.tools.demo import free_port as free_udp_port
 
 __all__ = ["REPO", "Proc", "ProcGroup", "free_udp_port"]
 

@@ -1,4 +1,4 @@
-"""The barrier math of companion/barriers.py, checked independently of how it is computed.
+"""The barrier math of companion/law/barriers.py, checked independently of how it is computed.
 
 * sympy: h is differentiated symbolically along the model (eq:lin_accel, eq:Rdot, eq:omega_accel, with
   Ḟ = 0 and constant τ) on the full state (r, ṙ, the nine entries of R, Ω), and compared numerically with the
@@ -20,11 +20,11 @@ import sympy as sp
 from hypothesis import given, settings, strategies as st
 from sympy.calculus.finite_diff import finite_diff_weights
 
-from companion.barriers import (
+from companion.law.barriers import (
     Jet, KINDS, altitude_jet, barrier_constraint, barrier_jet, barrier_value, check_hurwitz,
     ecbf_chain, ecbf_gains, lateral_jet, rectellipse_jet, tilt_jet,
 )
-from companion.state import Model, VehicleState
+from companion.law.state import Model, VehicleState
 from mavlink_msgs.attitude import euler_to_rotmat
 from mavlink_msgs.profile import RELATIVE_DEGREE
 from mavlink_msgs.scenario import BARRIER_STATES, BarrierConfig

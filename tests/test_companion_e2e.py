@@ -433,9 +433,9 @@ def test_refused_setpoints_never_reach_the_vehicle(procs, rigs, scenario, tmp_pa
 # -- 3. failsafes ------------------------------------------------------------------------------------
 
 def cascade_toward(target, yaw=0.0):
-    """A commander's nominal: the paper's cascade (companion.nominal) toward a fixed point."""
-    from companion.nominal import nominal_command
-    from companion.state import Model, VehicleState
+    """A commander's nominal: the paper's cascade (companion.law.nominal) toward a fixed point."""
+    from companion.law.nominal import nominal_command
+    from companion.law.state import Model, VehicleState
     from mavlink_msgs.attitude import euler_to_rotmat
     from mavlink_msgs.profile import load_profile
     prof = load_profile("paper")

@@ -16,7 +16,7 @@ import sys
 import pytest
 from pymavlink import mavutil
 
-from companion.metrics import read_truth
+from companion.tools.metrics import read_truth
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

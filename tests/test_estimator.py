@@ -1,6 +1,6 @@
-"""The Kalman estimate (companion/estimator.py, design §4, issue 4 item 4 and its last "Done means").
+"""The Kalman estimate (companion/law/estimator.py, design §4, issue 4 item 4 and its last "Done means").
 
-Closed-loop checks fly the paper's unified experiment in-process (companion/sim.py) with the
+Closed-loop checks fly the paper's unified experiment in-process (companion/tools/sim.py) with the
 profile's noise (σ 0.02 m, 0.05 m/s, 0.005 rad, 0.02 rad/s) and compare, on the plant's TRUTH and
 with the same seed, the estimate against the raw telemetry.  Unit checks feed the estimator
 directly: out-of-order and NaN telemetry, a yaw crossing ±π, a long gap, the noise-free case.
@@ -9,8 +9,8 @@ import math
 
 import pytest
 
-from companion import sim
-from companion.estimator import REINIT_GAP, StateEstimator
+from companion.tools import sim
+from companion.law.estimator import REINIT_GAP, StateEstimator
 from mavlink_msgs.attitude import rotmat_to_euler, wrap_pi
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario

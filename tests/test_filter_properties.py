@@ -1,9 +1,9 @@
 """Closed-loop properties of the safety filter (issue 3, "Done means"): the real core
-(:func:`companion.safety_filter.certify`) on the real plant dynamics (:class:`plant.vehicle.Vehicle`,
+(:func:`companion.law.safety_filter.certify`) on the real plant dynamics (:class:`plant.vehicle.Vehicle`,
 RK4 rigid body + ideal actuators + the autopilot's body-rate loop), noise-free, no mocks.
 
 Each control tick: the vehicle's TRUE state → ``certify(state, nominal)`` → SET_ATTITUDE_TARGET to the
-autopilot → physics to the next tick (exactly what :func:`companion.sim.run` does, with an adversarial
+autopilot → physics to the next tick (exactly what :func:`companion.tools.sim.run` does, with an adversarial
 pilot instead of the nominal cascade).
 
 What ECBF theory promises, and therefore what is asserted (paper Def. 2; design §3):
@@ -31,11 +31,11 @@ from dataclasses import dataclass, field
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from companion.barriers import barrier_constraint, barrier_value
-from companion.config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
-from companion.nominal import RateCommand
-from companion.safety_filter import certify
-from companion.state import Model, VehicleState
+from companion.law.barriers import barrier_constraint, barrier_value
+from companion.law.config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
+from companion.law.nominal import RateCommand
+from companion.law.safety_filter import certify
+from companion.law.state import Model, VehicleState
 from mavlink_msgs.attitude import euler_to_quat, euler_to_rotmat, quat_to_rotmat
 from mavlink_msgs.messages import AttitudeTarget
 from mavlink_msgs.profile import load_profile
@@ -297,7 +297,7 @@ def test_exact_and_osqp_backends_agree_in_certify():
 # ---------------------------------------------------------------------------------------------- 4. infeasibility
 
 LAT3 = ("lateral_position", "lateral_velocity", "tilt")
-# Actuator limits to companion/qp.py's stated feasibility tolerance (REL_TOL = 1e-12, relative).  Bit-exact
+# Actuator limits to companion/law/qp.py's stated feasibility tolerance (REL_TOL = 1e-12, relative).  Bit-exact
 # limits once missed by a few ulp on relaxed steps; see test_relaxed_torque_respects_actuator_limits_bit_exactly.
 LIMIT_TOL = 1e-12
 
@@ -350,7 +350,7 @@ def _check_policy(nom, safe, rec):
 
 def test_forced_infeasibility_relaxes_velocity_before_position_and_tilt():
     """Torque QP infeasible at the edge of the lateral set with an aggressive nominal (policy of
-    companion/qp.py): the result is not the nominal, |τ| ≤ 20 and 0 ≤ F ≤ 36 hold exactly, status
+    companion/law/qp.py): the result is not the nominal, |τ| ≤ 20 and 0 ≤ F ≤ 36 hold exactly, status
     "relaxed", and the velocity barrier (priority 3) is the one given up while position (2) and tilt
     (1) stay exact."""
     got = _find_infeasible(random.Random(11), LAT3, want_relaxed=("lateral_velocity",))

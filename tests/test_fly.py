@@ -1,4 +1,4 @@
-"""The ``fly`` pilot (companion/pilot.py): its sans-I/O core, and real processes over loopback UDP.
+"""The ``fly`` pilot (companion/tools/pilot.py): its sans-I/O core, and real processes over loopback UDP.
 
 End-to-end tests start ``python -m plant`` in lockstep (``--connect udpin:127.0.0.1:0``: it prints
 the port it bound) and ``python -m companion fly --connect udpout:127.0.0.1:PORT``, wait for fly's
@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 from procs import REPO, ProcGroup
 
-from companion import pilot as pilot_mod
-from companion.pilot import Pilot
+from companion.tools import pilot as pilot_mod
+from companion.tools.pilot import Pilot
 from mavlink_msgs.dialect import mavlink, new_encoder
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario

@@ -1,4 +1,4 @@
-"""``safety-companion identify`` (companion/identify.py): the fit, the profile it writes, the bound on the
+"""``safety-companion identify`` (companion/tools/identify.py): the fit, the profile it writes, the bound on the
 manoeuvre, and real processes over loopback UDP against the bundled plant (lockstep) in both dialects.
 
 The plant flies a known profile; identify starts from a base profile that is wrong where it matters and
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from companion import identify as ident_mod
-from companion import pilot as pilot_mod
+from companion.tools import identify as ident_mod
+from companion.tools import pilot as pilot_mod
 from mavlink_msgs.dialect import mavlink, new_encoder
 from mavlink_msgs.profile import ThrustCurve, load_profile
 

@@ -5,11 +5,11 @@ the torque QP is infeasible.  The companion therefore enforces the velocity limi
 barrier needs (QS_LV_AUTO).  Checked on the plant's truth, in-process, noise-free."""
 import math
 
-from companion.config import BarrierSet
-from companion.nominal import RateCommand
-from companion.safety_filter import certify
-from companion.sim import _truth_state, make_vehicle
-from companion.state import Model
+from companion.law.config import BarrierSet
+from companion.law.nominal import RateCommand
+from companion.law.safety_filter import certify
+from companion.tools.sim import _truth_state, make_vehicle
+from companion.law.state import Model
 from mavlink_msgs.messages import AttitudeTarget
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import BarrierConfig, parse_scenario

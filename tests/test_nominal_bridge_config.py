@@ -5,10 +5,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.bridge import gyroscopic, rates_to_torques, torques_to_rates
-from companion.config import BarrierSet
-from companion.nominal import nominal_command
-from companion.state import Model, VehicleState
+from companion.law.bridge import gyroscopic, rates_to_torques, torques_to_rates
+from companion.law.config import BarrierSet
+from companion.law.nominal import nominal_command
+from companion.law.state import Model, VehicleState
 from mavlink_msgs.attitude import euler_to_rotmat
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario

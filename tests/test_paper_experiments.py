@@ -7,7 +7,7 @@ break their barriers, so these checks can fail.
 """
 import pytest
 
-from companion import sim
+from companion.tools import sim
 from companion.cli import PAPER_EXPERIMENTS
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario

@@ -1,6 +1,6 @@
 """The two QPs (paper eq:u1-qp-control, eq:u2-qp-control), their input sets and the infeasibility policy.
 
-Why the exact 2-D search is complete (companion/qp.py `_project2`): the projection u* of û onto a
+Why the exact 2-D search is complete (companion/law/qp.py `_project2`): the projection u* of û onto a
 non-empty polygon is unique.  If û is infeasible, u* − û = Σ μ_i a_i with μ ≥ 0 over the binding rows,
 and at least one binding row is violated by û — otherwise μᵀGμ = Σ μ_i (a_i·u* − a_i·û) ≤ 0 with G the
 Gram matrix forces μ = 0.  So u* is the projection onto a violated line, or the vertex of a violated line
@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.actuation import (mixer_inverse, rotor_thrusts, thrust_constraints_for, torque_input_constraints,
+from companion.law.actuation import (mixer_inverse, rotor_thrusts, thrust_constraints_for, torque_input_constraints,
                                  yaw_torque_range)
-from companion.qp import (OSQP_DEFAULT, LinearConstraint, osqp_solve, solve_projection,
+from companion.law.qp import (OSQP_DEFAULT, LinearConstraint, osqp_solve, solve_projection,
                           thrust_input_constraints)
 from mavlink_msgs.profile import load_profile
 

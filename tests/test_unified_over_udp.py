@@ -9,7 +9,7 @@ is the bound a filter that works must meet; raw noise alone would exceed it.
 """
 import pytest
 
-from companion import demo, report
+from companion.tools import demo, report
 
 POS_TOL, VEL_TOL = 0.005, 0.010
 

@@ -27,7 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from mavlink_msgs.profile import load_profile  # noqa: E402
 from mavlink_msgs.scenario import Scenario, load_scenario  # noqa: E402
 
-from .config import KIND_CODES, BarrierSet  # noqa: E402
+from ..law.config import KIND_CODES, BarrierSet  # noqa: E402
 from .metrics import barrier_figures, read_truth, rect_h, rms, tracking_errors_inside  # noqa: E402
 
 FIG_SIZE = (10.0, 6.0)   # inches at DPI → 1000 × 600 px

@@ -10,7 +10,7 @@ run them (only the ports are chosen free):
 
 The pilot flies the nominal cascade at the reference, the companion makes every command safe,
 the plant records its truth.  When the pilot is done, the others are stopped (SIGTERM), and
-:mod:`companion.report` draws the figures and writes the summary.  Any child that dies early stops
+:mod:`companion.tools.report` draws the figures and writes the summary.  Any child that dies early stops
 the run with its last words; Ctrl-C stops everything.
 """
 from __future__ import annotations

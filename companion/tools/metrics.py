@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from mavlink_msgs.attitude import quat_to_rotmat
 from mavlink_msgs.scenario import Scenario
 
-from .config import BarrierSet
+from ..law.config import BarrierSet
 
 TRUTH_HEADER = ("t,x,y,z,vx,vy,vz,qw,qx,qy,qz,p,q,r,F,tau_x,tau_y,tau_z,"
                 "cmd_thrust,cmd_p,cmd_q,cmd_r").split(",")

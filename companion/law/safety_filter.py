@@ -10,9 +10,9 @@ did.  In order, every control step (paper Alg. 1 then Alg. 2):
    F = F*, Ḟ = 0) and the actuator set at F* (a box, or the mixer's reachable polygon).
 
 The nominal torque M̂ comes from the nominal rates through the profile's rate-loop model, and M*
-goes back to the rate request that produces it (:mod:`companion.bridge`).  The yaw rate passes.
+goes back to the rate request that produces it (:mod:`companion.law.bridge`).  The yaw rate passes.
 
-Infeasibility (paper §VI) never forwards the nominal: :func:`companion.qp.solve_projection`
+Infeasibility (paper §VI) never forwards the nominal: :func:`companion.law.qp.solve_projection`
 relaxes barriers lowest priority first (velocity, then position, then tilt) with heavily
 penalised slacks, keeping the actuator limits hard; every such step is flagged in the record.
 

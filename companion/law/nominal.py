@@ -2,7 +2,7 @@
 
 Position PD → thrust (eq:thrust) → desired R13, R23 → Ṙ13, Ṙ23 by a P law → p, q (eq:pq_cmd);
 yaw by a P law.  The body-rate loop that turns (p, q, r) into torques belongs to the vehicle
-(the plant's autopilot, or an ArduPilot/PX4 rate controller); :mod:`companion.bridge` models it.
+(the plant's autopilot, or an ArduPilot/PX4 rate controller); :mod:`companion.law.bridge` models it.
 
 Sign (design.md §3): the paper writes e = r − r_d with "positive definite" gains, which pushes the
 vehicle away from the reference; we use e = r_d − r and positive gains.  The paper's yaw law

@@ -55,9 +55,9 @@ from mavlink_msgs.messages import AttitudeTarget, heartbeat, nonfinite_fields, p
 from mavlink_msgs.profile import Profile
 from mavlink_msgs.scenario import Scenario
 
-from .nominal import nominal_command
-from .thrust import thrust_command
-from .state import Model, VehicleState
+from ..law.nominal import nominal_command
+from ..law.thrust import thrust_command
+from ..law.state import Model, VehicleState
 
 SYSTEM_ID, COMPONENT_ID = 245, 190        # MAVSDK's ids on the wire (peers.md)
 AUTOPILOT_COMPONENT = 1

@@ -23,7 +23,7 @@ from functools import lru_cache
 
 from mavlink_msgs.profile import Profile
 
-from companion.qp import LinearConstraint, thrust_input_constraints
+from companion.law.qp import LinearConstraint, thrust_input_constraints
 
 __all__ = ["thrust_input_constraints", "thrust_constraints_for", "torque_input_constraints",
            "mixer_inverse", "rotor_thrusts", "yaw_torque_range"]

@@ -1,4 +1,4 @@
-"""``safety-companion run``: the UDP shell around :class:`companion.core.CompanionCore`.
+"""``safety-companion run``: the UDP shell around :class:`companion.runtime.core.CompanionCore`.
 
 One loop, no threads: wait until a socket is readable (or the next periodic duty is due), drain
 every link completely (``Link.recv``), hand each message to the core, send what it returns, and
@@ -32,7 +32,7 @@ from mavlink_msgs.profile import ProfileError, _num, check_keys
 from mavlink_msgs.scenario import _barrier
 from mavlink_msgs.tlog import TlogWriter
 
-from .config import KIND_CODES, BarrierSet
+from ..law.config import KIND_CODES, BarrierSet
 from .core import BYPASS_SETPOINTS, GROUND, STATUSTEXT_MIN_GAP, VEHICLE, CompanionCore, CoreConfig
 
 DEFAULT_VEHICLE = "udpout:127.0.0.1:14560"     # the bundled plant's default (udpin:127.0.0.1:14560)

@@ -51,7 +51,7 @@ kept in [−π, π): the yaw residual is wrapped, so a truth crossing ±π moves
 the cut without a jump in R (the estimate's yaw only changes representation).  The vehicle's
 clock is the only clock.
 
-Measured with companion/sim.py, profile "paper", noise ×1 (σ 0.02 m, 0.05 m/s, 0.005 rad,
+Measured with companion/tools/sim.py, profile "paper", noise ×1 (σ 0.02 m, 0.05 m/s, 0.005 rad,
 0.02 rad/s), ``run(..., estimator="raw")`` vs ``"kalman"``, same seeds, full 30 s flights:
 
 Estimate RMS / raw RMS against the truth (3-vector norms; seeds 1 | 2, same for all four experiments
@@ -72,7 +72,7 @@ noise the filter cannot average out over its memory plus a ~1 mm/s velocity erro
 attitude estimate), and it is exactly the band the barrier loop follows; the truth sits at the
 estimate's boundary minus that error, i.e. ≈2.5σ of it.  Raising the process noise makes it worse,
 not better (table above).  So the filter enforces each barrier k·σ of the estimate (from P) inside
-its limits (companion.safety_filter.estimation_margins, QS_EST_K, default 2): then the worst position
+its limits (companion.law.safety_filter.estimation_margins, QS_EST_K, default 2): then the worst position
 overshoot is 0.4 mm (k = 1: 1.9 mm) and velocity 0.2 mm/s, same seeds (README, "Estimation").
 Cost: ≈40 µs per tick in a tight loop, ≈65 µs inside the bench's replay (two messages, one fused
 update, state(), std()), against ≈80 / ≈110 µs with filterpy's generic ``update`` (full H products,

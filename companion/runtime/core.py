@@ -2,7 +2,7 @@
 
 :class:`CompanionCore` is fed decoded MAVLink messages — with their raw bytes, which side they
 came from and a monotonic wall time — and returns what to send where.  It owns no socket, no
-thread and no clock: :mod:`companion.process` is the thin UDP shell around it, and tests drive it
+thread and no clock: :mod:`companion.runtime.process` is the thin UDP shell around it, and tests drive it
 directly.  What it does (issue 4):
 
 * **Routing** like mavlink-router: vehicle → every ground endpoint, ground → vehicle, raw bytes
@@ -32,12 +32,12 @@ from mavlink_msgs.messages import (RATES_IGNORE, AttitudeTarget, heartbeat, para
                                    statustext)
 from mavlink_msgs.profile import Profile
 
-from .config import BarrierSet, KIND_CODES
-from .estimator import StateEstimator
-from .nominal import RateCommand, nominal_command
-from .safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certify, estimation_margins
-from .state import Model, VehicleState
-from .thrust import thrust_command, thrust_force
+from ..law.config import BarrierSet, KIND_CODES
+from ..law.estimator import StateEstimator
+from ..law.nominal import RateCommand, nominal_command
+from ..law.safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certify, estimation_margins
+from ..law.state import Model, VehicleState
+from ..law.thrust import thrust_command, thrust_force
 
 VEHICLE, GROUND = "vehicle", "ground"
 BYPASS_SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",

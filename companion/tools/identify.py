@@ -9,7 +9,7 @@
    (``rotors``: F_max / 4 per rotor) with a linear ``[thrust_curve]``;
    ``ATC_INPUT_TC`` becomes ``[attitude_loop].gain`` = 1 / ATC_INPUT_TC; the rate P gains go in ``source``.
 2. **A short, bounded manoeuvre** for what is not published.  Airborne the way ``fly`` gets there
-   (:class:`~companion.pilot.Pilot`'s sequences are reused as they are: PX4 setpoints → arm → OFFBOARD;
+   (:class:`~companion.tools.pilot.Pilot`'s sequences are reused as they are: PX4 setpoints → arm → OFFBOARD;
    ArduPilot GUID_OPTIONS bit 3 → GUIDED → arm → NAV_TAKEOFF), then, answering every telemetry tick:
 
    * ``settle`` ``SETTLE_S``: the nominal cascade holds the position where identification began;
@@ -32,7 +32,7 @@
    back with :func:`~mavlink_msgs.profile.load_profile` before identify says it is done; its ``source`` says
    what came from which parameter and what from which manoeuvre (with the fit residuals).
 
-:class:`Identifier` is sans-I/O like :class:`~companion.pilot.Pilot` (it is one: the sequences, the telemetry
+:class:`Identifier` is sans-I/O like :class:`~companion.tools.pilot.Pilot` (it is one: the sequences, the telemetry
 pairing and the heartbeats are the pilot's); :func:`identify` is the thin loop.
 """
 from __future__ import annotations
@@ -49,8 +49,8 @@ from mavlink_msgs.profile import Profile, load_profile
 from mavlink_msgs.scenario import Initial, Reference, Scenario
 
 from . import pilot as pilot_mod
-from .nominal import nominal_command
-from .thrust import thrust_command
+from ..law.nominal import nominal_command
+from ..law.thrust import thrust_command
 from .pilot import AUTOPILOT_COMPONENT, DONE, FLYING, Pilot
 
 PARAMS = {

@@ -25,12 +25,12 @@ from plant.truth import HEADER, TruthLog
 from plant.vehicle import Vehicle
 from plant.wind import Wind
 
-from .config import BarrierSet
-from .estimator import StateEstimator
+from ..law.config import BarrierSet
+from ..law.estimator import StateEstimator
 from .metrics import barrier_figures, rms, tracking_errors_inside
-from .nominal import nominal_command
-from .safety_filter import EST_K_DEFAULT, certify, estimation_margins
-from .state import Model, VehicleState
+from ..law.nominal import nominal_command
+from ..law.safety_filter import EST_K_DEFAULT, certify, estimation_margins
+from ..law.state import Model, VehicleState
 
 
 @dataclass

@@ -4,7 +4,7 @@ A composition module (like ``sim`` and ``demo``): it may import ``plant``.  Five
 
 1. **Per-stage cost of one control step**, median and p99 over ``--steps`` ticks of a recorded noisy
    unified flight (the real telemetry datagrams and nominals of an in-process flight through
-   :class:`~companion.core.CompanionCore`, replayed stage by stage): decode, Kalman update, barrier
+   :class:`~companion.runtime.core.CompanionCore`, replayed stage by stage): decode, Kalman update, barrier
    derivatives, thrust QP, torque QP, encode; the real ``certify`` call; and the whole core
    (telemetry messages → safe command; nominal → safe command).
 2. **Latency added over loopback**, in one run, against raw UDP forwarding and a bare pymavlink relay
@@ -16,7 +16,7 @@ A composition module (like ``sim`` and ``demo``): it may import ``plant``.  Five
 3. **Highest lossless command rate**: 250, 500, 1000, 2000, 4000, … Hz until a command is lost or
    answered later than ``LATE_S`` (a backlog).
 4. **Plant physics real-time factor** at 1 kHz (:mod:`plant.bench`) and the **lockstep loop** over UDP
-   (plant + companion + fly, :func:`companion.demo.fly_experiment`), in simulated s per wall s.
+   (plant + companion + fly, :func:`companion.tools.demo.fly_experiment`), in simulated s per wall s.
 5. **OSQP at its default settings vs the exact solver**, on the flight's own QPs: time and max violation.
 
     safety-companion bench [--steps 10000] [--seconds 3] [--json FILE] [--parts stages,latency,...]
@@ -42,15 +42,15 @@ from mavlink_msgs.messages import AttitudeTarget
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario
 
-from . import qp
-from .actuation import torque_input_constraints
-from .barriers import barrier_constraint
-from .bridge import rates_to_torques
-from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
-from .core import VEHICLE, CompanionCore, CoreConfig
-from .estimator import StateEstimator
-from .nominal import RateCommand, nominal_command
-from .safety_filter import _tightened, certify
+from ..law import qp
+from ..law.actuation import torque_input_constraints
+from ..law.barriers import barrier_constraint
+from ..law.bridge import rates_to_torques
+from ..law.config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
+from ..runtime.core import VEHICLE, CompanionCore, CoreConfig
+from ..law.estimator import StateEstimator
+from ..law.nominal import RateCommand, nominal_command
+from ..law.safety_filter import _tightened, certify
 
 PARTS = ("stages", "latency", "sweep", "physics", "lockstep", "osqp")
 SCENARIO = "unified"
@@ -291,7 +291,7 @@ STAGE_ROWS = (("decode", "decode (pymavlink: one tick's 3 telemetry datagrams + 
 
 
 def relay_main(argv: list[str]) -> int:
-    """``python -m companion.bench relay raw|pymavlink VEHICLE_PORT COMMANDER_PORT``: the floors."""
+    """``python -m companion.tools.bench relay raw|pymavlink VEHICLE_PORT COMMANDER_PORT``: the floors."""
     mode, vport, cport = argv[0], int(argv[1]), int(argv[2])
     socks = []
     for port in (vport, cport):
@@ -343,7 +343,7 @@ def _relay_cmd(kind: str, vport: int, cport: int) -> list[str]:
     if kind == "companion":
         return [py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{vport}", "--commander",
                 f"udpout:127.0.0.1:{cport}", "--gcs", "none", "--scenario", SCENARIO, "--quiet"]
-    return [py, "-m", "companion.bench", "relay", kind, str(vport), str(cport)]
+    return [py, "-m", "companion.tools.bench", "relay", kind, str(vport), str(cport)]
 
 
 def _udp(port: int = 0) -> socket.socket:
