@@ -187,9 +187,26 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def cmd_report(args) -> int:
-    from .tools import report
+def cmd_campaign(args) -> int:
+    from .tools import campaign, campaign_report   # the composition: imports plant (on the workers)
 
+    try:
+        s = campaign.run_campaign(args.envelope, args.n, args.seed, Path(args.out), mode=args.mode,
+                                  scheduler=args.scheduler, workers=args.workers, resume=args.resume,
+                                  duration=args.duration, timeout=args.flight_timeout, quiet=args.quiet)
+    except campaign.CampaignError as e:
+        print(f"safety-companion campaign: {e}", file=sys.stderr)
+        return 2
+    print(campaign_report.format_summary(s) + f"\n-> {args.out}/")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .tools import campaign_report, report
+
+    if campaign_report.is_campaign(Path(args.path)):
+        print(campaign_report.format_summary(campaign_report.report(Path(args.path))))
+        return 0
     for s in report.report_all(Path(args.path)):
         print(report.format_run(s) + "\n")
     return 0
@@ -294,7 +311,26 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true", help="no progress")
     d.set_defaults(func=cmd_demo)
 
-    rp = sub.add_parser("report", help="redraw the figures and summary of a saved run (or a directory of runs)")
+    c = sub.add_parser("campaign", help="thousands of randomized flights (Dask), judged on the truth by the "
+                       "distance outside each set; a Parquet table, a summary and figures")
+    c.add_argument("envelope", nargs="?", default="default",
+                   help="envelope TOML (a distribution for every scenario field) or a built-in name (default: default)")
+    c.add_argument("--n", type=int, default=100, help="number of flights (default 100)")
+    c.add_argument("--seed", type=int, default=1, help="campaign seed: flight i is the draw (seed, i) (default 1)")
+    c.add_argument("--out", default="runs/campaign", help="output directory (default runs/campaign)")
+    c.add_argument("--mode", choices=("sim", "lockstep", "realtime"), default="sim",
+                   help="sim: in-process (default); lockstep/realtime: plant, companion and pilot as processes over UDP")
+    where = c.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", help="an existing Dask scheduler (tcp://host:8786) instead of a local cluster")
+    where.add_argument("--workers", type=int, help="local worker processes (default: one per core; realtime: 1)")
+    c.add_argument("--resume", action="store_true", help="continue the campaign in --out: skip flights in its table")
+    c.add_argument("--duration", type=float, help="s per flight (default: the envelope's)")
+    c.add_argument("--flight-timeout", type=float, help="wall s before a flight is a timeout row (default: from its duration)")
+    c.add_argument("--quiet", action="store_true", help="no progress")
+    c.set_defaults(func=cmd_campaign)
+
+    rp = sub.add_parser("report", help="redraw the figures and summary of a saved run, a directory of runs, "
+                        "or a campaign directory")
     rp.add_argument("path")
     rp.set_defaults(func=cmd_report)
 

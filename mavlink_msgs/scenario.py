@@ -195,3 +195,42 @@ def load_scenario(name_or_path: str) -> Scenario:
     """A built-in scenario by name, or a TOML file by path; ProfileError says what is wrong."""
     data, where = read_toml(BUILTIN_DIR, "scenario", name_or_path)
     return parse_scenario(data, where)
+
+
+def _toml_value(v) -> str:
+    """A TOML literal that reads back to exactly ``v`` (floats by repr: shortest round-trip)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"cannot write {v!r} to a scenario")
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML form for {v!r}")
+
+
+def scenario_to_toml(scn: Scenario) -> str:
+    """The scenario as a TOML file that :func:`parse_scenario` reads back to an equal Scenario,
+    so a drawn flight (``safety-companion campaign``) replays exactly with ``sim`` or ``demo``."""
+    v = _toml_value
+    out = [f"name = {v(scn.name)}", f"description = {v(scn.description)}", f"profile = {v(scn.profile)}",
+           f"duration = {v(scn.duration)}", f"seed = {v(scn.seed)}", f"noise = {v(scn.noise)}", "",
+           "[initial]"]
+    out += [f"{k} = {v(getattr(scn.initial, k))}" for k in ("position", "velocity", "attitude", "rates")]
+    ref = scn.reference
+    out += ["", "[reference]", f"amplitude = {v(ref.amplitude)}", f"omega = {v(ref.omega)}",
+            f"offset = {v(ref.offset)}", f"yaw = {v(ref.yaw)}"]
+    w = scn.wind
+    out += ["", "[wind]", f"force = {v(w.force)}", f"gust = {v(w.gust)}", f"gust_tau = {v(w.gust_tau)}"]
+    for b in scn.barriers:
+        out += ["", "[[barrier]]", f"kind = {v(b.kind)}", f"center = {v(b.center)}", f"limit = {v(b.limit)}",
+                f"r = {v(b.r)}", f"enabled = {v(b.enabled)}"]
+        if b.poles is not None:
+            out.append(f"poles = {v(b.poles)}")
+    for e in scn.events:
+        sets = ", ".join(f"{k} = {v(x)}" for k, x in e.set.items())
+        out += ["", "[[event]]", f"t = {v(e.t)}", f"set = {{ {sets} }}"]
+    return "\n".join(out) + "\n"

@@ -28,6 +28,7 @@ from pathlib import Path
 from mavlink_msgs.scenario import load_scenario
 
 from . import report as report_mod
+from .progress import Progress
 
 LOCKSTEP_WAIT = 0.5          # s the companion waits for each tick's nominal (lockstep)
 T0_RE = re.compile(r"t=0 at vehicle ([0-9.]+) s")
@@ -99,10 +100,13 @@ class Children:
 
 
 def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool = False,
-                   progress=None, companion: bool = True, duration: float | None = None) -> Path:
+                   progress=None, companion: bool = True, duration: float | None = None,
+                   timeout: float | None = None) -> Path:
     """Fly one experiment through plant + companion + pilot; the run directory.
 
-    ``companion=False`` flies the pilot straight at the plant (the same flight, unguarded)."""
+    ``companion=False`` flies the pilot straight at the plant (the same flight, unguarded);
+    ``timeout``: wall seconds before the flight is stopped as making no progress (default: from
+    its duration)."""
     scn = load_scenario(name)
     run = out / scn.name
     run.mkdir(parents=True, exist_ok=True)
@@ -136,7 +140,8 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
             kids.start("companion", comp)
         time.sleep(0.3)          # both sockets bound before the pilot's first packet
         pilot = kids.start("fly", fly, stdout=subprocess.PIPE)
-        deadline = time.monotonic() + 60.0 + (scn.duration * 1.5 if realtime else scn.duration * 3)
+        deadline = time.monotonic() + (timeout if timeout else
+                                       60.0 + (scn.duration * 1.5 if realtime else scn.duration * 3))
         while pilot.poll() is None:
             who = kids.crashed()
             if who:
@@ -171,19 +176,22 @@ def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = Fa
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
 
-    def progress(name, t, total):
-        if not quiet:
-            print(f"\r  {name}: {min(t, total):5.1f} / {total:g} s simulated", end="", file=sys.stderr, flush=True)
-
     summaries = []
     for i, name in enumerate(names):
+        bar = None
         if not quiet:
-            print(f"[{i + 1}/{len(names)}] {load_scenario(name).name}: plant + companion + pilot over UDP "
+            scn = load_scenario(name)
+            print(f"[{i + 1}/{len(names)}] {scn.name}: plant + companion + pilot over UDP "
                   f"({'real time' if realtime else 'lockstep'}, {'noisy' if noise else 'noise-free'})",
                   file=sys.stderr, flush=True)
-        run = fly_experiment(name, out, noise=noise, realtime=realtime, progress=progress)
-        if not quiet:
-            print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
+            # A bar on a terminal; whole lines (not carriage-return frames) in a log.
+            bar = Progress(scn.duration, f"  {scn.name}", "s simulated", every=0.25)
+        try:
+            run = fly_experiment(name, out, noise=noise, realtime=realtime,
+                                 progress=(lambda _n, t, _total: bar.update(t)) if bar else None)
+        finally:
+            if bar:
+                bar.close()
         summaries.append(report_mod.report(run))
         print(report_mod.format_run(summaries[-1]) + f"\n  -> {run}/\n", flush=True)
     (out / "summary.md").write_text("# quadsafe demo\n\n" + "\n\n".join(report_mod.format_run(s) for s in summaries)
