@@ -13,6 +13,7 @@ import struct
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
@@ -46,7 +47,7 @@ def test_demo_writes_every_file(run):
                  "summary.json", "states.png", "barriers.png", "path3d.png"):
         assert (d / name).is_file() and (d / name).stat().st_size > 0, name
     assert (d.parent / "summary.md").is_file()
-    assert "unified" in p.stdout and "max excess" in p.stdout        # the summary on the terminal too
+    assert "unified" in p.stdout and "excess (Euclidean)" in p.stdout    # the summary on the terminal too
     assert "[1/1] unified" in p.stderr                                 # progress
 
 
@@ -78,10 +79,25 @@ def test_summary_numbers_match_the_truth_csv(run):
     s = json.loads((d / "summary.json").read_text())
     cols = read_truth(d / "truth.csv")
     t0 = s["reference_t0"]
-    # Recompute the lateral position excess after entry directly (it starts inside: all rows count).
-    excess = max(max(abs(x) - 2.0, abs(y) - 2.0) for x, y in zip(cols["x"], cols["y"]))
+    # Recompute the lateral position excess after entry (it starts inside: all rows count) by brute force on the
+    # rows nearest the boundary of x, y ±2, r = 4 (the largest Σ(s/p)^4) and the judge's worst row: the signed
+    # distance to 2 × 100,000 boundary points of the graphs y(x), x(y), mirrored into the four quadrants.
+    u = np.linspace(0.0, 1.0, 100_000)
+    w = (1.0 - u ** 4) ** 0.25
+    qx, qy = np.concatenate([2 * u, 2 * w]), np.concatenate([2 * w, 2 * u])
+    bx, by = np.concatenate([qx, -qx, qx, -qx]), np.concatenate([qy, qy, -qy, -qy])
+    x, y, t = np.array(cols["x"]), np.array(cols["y"]), np.array(cols["t"])
+    g = (x / 2) ** 4 + (y / 2) ** 4
     lp = next(b for b in s["barriers"] if b["kind"] == "lateral_position")
-    assert lp["started_inside"] and math.isclose(lp["max_excess"], excess, abs_tol=1e-12)
+    at_worst = int(np.argmin(np.abs(t - lp["worst_t"])))
+    rows = set(np.argsort(g)[-100:]) | {at_worst}
+    brute = {i: math.copysign(np.hypot(bx - x[i], by - y[i]).min(), g[i] - 1) for i in rows}
+    assert lp["started_inside"] and math.isclose(lp["excess"], max(brute.values()), abs_tol=1e-5)
+    # worst_t is a row whose distance is the excess (neighbouring rows may tie within the brute force's 1e-5).
+    assert math.isclose(lp["worst_t"], t[at_worst], abs_tol=1e-9)
+    assert math.isclose(brute[at_worst], lp["excess"], abs_tol=1e-5)
+    # Euclidean, never below the per-axis excess it replaced.
+    assert lp["excess"] >= max(np.maximum(np.abs(x), np.abs(y)) - 2.0) - 1e-12
     # The ẋ barrier starts outside (ẋ = 1.8 > 1.25): its entry is the first row inside the rectellipse.
     first_in = next(t for t, vx, vy in zip(cols["t"], cols["vx"], cols["vy"])
                     if (vx / 1.25) ** 4 + (vy / 0.9) ** 4 <= 1.0)

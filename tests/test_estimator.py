@@ -31,7 +31,7 @@ def unified():
     out = {}
     for est in ("raw", "kalman"):
         res = sim.run(scn, profile=PROFILE, noise=1.0, estimator=est, seed=1)
-        out[est] = (res, {b["kind"]: b["max_excess"] for b in sim.summarize(scn, PROFILE, res)["barriers"]})
+        out[est] = (res, {b["kind"]: b["excess"] for b in sim.summarize(scn, PROFILE, res)["barriers"]})
     return out
 
 

@@ -35,7 +35,7 @@ def test_paper_experiment_barriers_hold_on_the_truth(flights, name):
     for b in s["barriers"]:
         tol = TOL[STATE_KIND[b["kind"]]]
         assert b["rows_after_entry"] > 0
-        assert b["max_excess"] <= tol, f"{b['kind']} exceeded its limit by {b['max_excess']:.4f} after entry"
+        assert b["excess"] <= tol, f"{b['kind']} exceeded its limit by {b['excess']:.4f} after entry"
 
 
 @pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
@@ -56,7 +56,7 @@ def test_mid_flight_limit_change_is_obeyed(flights):
     lv = next(b for b in s["barriers"] if b["kind"] == "lateral_velocity")
     # The tightened set is entered again after the change (a new stretch), then held.
     assert len(lv["entry_times"]) == 1 and lv["entry_times"][0] < 4.0
-    assert lv["max_excess"] <= TOL["velocity"]
+    assert lv["excess"] <= TOL["velocity"]
 
 
 @pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
@@ -73,5 +73,5 @@ def test_without_the_filter_the_same_flight_breaks_its_barriers(name):
     scn = load_scenario(name)
     prof = load_profile(scn.profile)
     s = sim.summarize(scn, prof, sim.run(scn, noise=0.0, filtered=False))
-    worst = max(b["max_excess"] for b in s["barriers"] if b["kind"] != "tilt")
+    worst = max(b["excess"] for b in s["barriers"] if b["kind"] != "tilt")
     assert worst > 20 * TOL["position"], f"{name}: unfiltered flight stayed inside ({worst:.4f})"

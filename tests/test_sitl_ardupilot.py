@@ -154,4 +154,4 @@ def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_tru
     lp = next(b for b in summary["barriers"] if b["kind"] == "lateral_position") if summary["barriers"] else None
     assert (tmp / "states.png").is_file() and "not computed" in rep.stdout
     if lp is not None:
-        assert lp["max_excess"] <= TOL
+        assert lp["excess"] <= TOL

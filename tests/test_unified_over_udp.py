@@ -31,7 +31,7 @@ def test_unified_through_the_companion_holds_every_barrier_on_the_truth(flights)
         if b["kind"] == "tilt":
             tol = 0.0
         assert b["rows_after_entry"] > 1000
-        assert b["max_excess"] <= tol, f"{b['kind']}: {b['max_excess'] * 1000:.1f} over the limit after entry"
+        assert b["excess"] <= tol, f"{b['kind']}: {b['excess'] * 1000:.1f} over the limit after entry"
 
 
 def test_unified_states_starting_outside_enter_their_sets(flights):
@@ -44,7 +44,7 @@ def test_unified_states_starting_outside_enter_their_sets(flights):
 
 def test_unified_without_the_companion_breaks_the_barriers(flights):
     _, bare = flights
-    worst = {b["kind"]: b["max_excess"] for b in bare["barriers"]}
+    worst = {b["kind"]: b["excess"] for b in bare["barriers"]}
     assert worst["lateral_position"] > 0.5 and worst["altitude_position"] > 0.5
     assert worst["lateral_velocity"] > 0.1
 

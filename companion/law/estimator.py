@@ -58,7 +58,8 @@ Estimate RMS / raw RMS against the truth (3-vector norms; seeds 1 | 2, same for 
 to ±0.0001): position 0.0025 / 0.0346 m (×14), velocity 0.0043–0.0051 / 0.0866 m/s (×17–20),
 attitude 0.0004 / 0.0087 rad (×20), rates 0.0010–0.0013 / 0.0345 rad/s (×27–34).
 
-max_excess after entry on the truth, raw → kalman with no estimation margin (QS_EST_K = 0)
+Per-axis excess after entry (max_i(|s_i − c_i| − p_i), the judge before design.md §9's Euclidean distance) on the
+truth, raw → kalman with no estimation margin (QS_EST_K = 0)
 (mm or mm/s; seed 1 | seed 2):
   altitude          z        −0.2 → −0.8 | +1.0 → −2.9     ż  +16.1 → +1.9 | +16.0 → +0.7
   lateral-position  x,y      +3.6 → +2.9 | +5.7 → +3.5

@@ -286,12 +286,13 @@ def summarize_run(run: Path) -> dict:
 
 def format_run(s: dict) -> str:
     out = [f"### {s['scenario']} (on the {s['source']})", "",
-           "| barrier | started inside | entry (s) | max excess after entry | min h after entry |",
-           "| --- | --- | --- | --- | --- |"]
+           "| barrier | started inside | entry (s) | excess (Euclidean) after entry | time outside (s) | unavoidable "
+           "| min h after entry |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
     for b in s["barriers"]:
         entry = ", ".join(f"{x:.2f}" for x in b["entry_times"]) or "–"
         out.append(f"| {b['kind']} | {'yes' if b['started_inside'] else 'no'} | {entry} | "
-                   f"{b['max_excess']:+.4f} | {b['min_h']:+.4f} |")
+                   f"{b['excess']:+.4f} | {b['time_outside']:.2f} | {b['unavoidable']:.4f} | {b['min_h']:+.4f} |")
     out.append("")
     if s["tracking_rows"]:
         out.append(f"- tracking RMS while the reference is well inside: {s['tracking_rms_inside_m'] * 100:.2f} cm "

@@ -196,12 +196,13 @@ def format_summary(s: dict) -> str:
              f"estimator {s['estimator']}, {s['duration_s']:g} s)"]
     if s["diverged"]:
         lines.append(f"DIVERGED: {s['diverged']}")
-    lines.append("| barrier | started inside | entry time (s) | max excess after entry | min h after entry |")
-    lines.append("| --- | --- | --- | --- | --- |")
+    lines.append("| barrier | started inside | entry time (s) | excess (Euclidean) after entry | time outside (s) "
+                 "| unavoidable | min h after entry |")
+    lines.append("| --- | --- | --- | --- | --- | --- | --- |")
     for b in s["barriers"]:
         entry = ", ".join(f"{x:.2f}" for x in b["entry_times"]) or "-"
         lines.append(f"| {b['kind']} | {'yes' if b['started_inside'] else 'no'} | {entry} | "
-                     f"{b['max_excess']:+.4f} | {b['min_h']:+.4f} |")
+                     f"{b['excess']:+.4f} | {b['time_outside']:.2f} | {b['unavoidable']:.4f} | {b['min_h']:+.4f} |")
     lines.append(f"tracking RMS where the reference is well inside: {s['tracking_rms_inside_m'] * 100:.2f} cm "
                  f"(max {s['tracking_max_inside_m'] * 100:.2f} cm over {s['tracking_rows']} rows)")
     if s["filtered"]:
