@@ -94,6 +94,7 @@ def test_a_flight_that_starts_outside_enters_then_leaves():
     assert f.time_outside == pytest.approx(0.5)
     assert f.min_h == pytest.approx(1 - 1.2 ** 4)
     assert f.unavoidable == pytest.approx(0.5, abs=1e-9)      # no braking model: the distance outside at start
+    assert f.unavoidable_inside == 0.0                         # started outside: no credit after entry
 
 
 def test_a_limit_change_starts_a_new_stretch():
@@ -108,6 +109,7 @@ def test_a_limit_change_starts_a_new_stretch():
     assert f.rows_after_entry == 200 + 200
     assert f.excess == pytest.approx(-0.2, abs=1e-9) and f.time_outside == 0.0
     assert f.unavoidable == pytest.approx(0.5, abs=1e-9)      # at rest, 0.5 m outside the new set
+    assert f.unavoidable_inside == 0.0
 
 
 def test_unavoidable_overshoot_on_the_x_limit_moving_outward():
@@ -122,6 +124,7 @@ def test_unavoidable_overshoot_on_the_x_limit_moving_outward():
     n, dt = 10, 0.01
     (f,) = barrier_figures(scn, PROFILE, columns(n, dt, x=[2.0] * n, vx=[1.0] * n))
     assert f.unavoidable == pytest.approx(expected, rel=1e-9)
+    assert f.unavoidable_inside == f.unavoidable              # on the boundary (inside): the excess may reach it
     # With a tilt barrier of 0.3 rad the braking is g·tan 0.3; moving inward nothing is unavoidable.
     scn = scenario([BarrierConfig("lateral_position", (0.0, 0.0), (2.0, 2.0), 4), BarrierConfig("tilt", (0.0,), (0.3,), 4)])
     lp = barrier_figures(scn, PROFILE, columns(n, dt, x=[2.0] * n, vx=[1.0] * n))[0]

@@ -21,6 +21,7 @@ from companion.law.actuation import (mixer_inverse, rotor_thrusts, thrust_constr
 from companion.law.qp import (OSQP_DEFAULT, LinearConstraint, osqp_solve, solve_projection,
                           thrust_input_constraints)
 from mavlink_msgs.profile import load_profile
+from companion.law import qp as qp_mod
 
 N_RANDOM = 1200
 
@@ -429,3 +430,29 @@ def test_ideal_profile_sets():
     assert tz == 20.0 and len(cons) == 4 and all(c.priority == 0 for c in cons)
     r = solve_projection((30.0, -30.0), cons)
     assert r.u == (20.0, -20.0) and r.status == "optimal"
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_least_margin_numpy_batch_equals_the_vertex_loop(n, monkeypatch):
+    """The relaxation LP's two implementations (loop for few vertices, numpy batch for many) agree."""
+    rng = random.Random(7 + n)
+
+    def rows(k):
+        out = []
+        for i in range(k):
+            a = [rng.gauss(0, 1) for _ in range(n)]
+            na = math.sqrt(sum(x * x for x in a))
+            out.append((tuple(x / na for x in a), rng.uniform(-3, 3), i))
+        return out
+    checked = 0
+    for _ in range(150):
+        hard, soft = rows(rng.randint(0, 9)), rows(rng.randint(1, 6))
+        monkeypatch.setattr(qp_mod, "VECTOR_MIN_VERTICES", 10**9)
+        loop = qp_mod._least_margin(hard, soft, n, 10.0)
+        monkeypatch.setattr(qp_mod, "VECTOR_MIN_VERTICES", 0)
+        batch = qp_mod._least_margin(hard, soft, n, 10.0)
+        assert (loop is None) == (batch is None)
+        if loop is not None:
+            assert batch == pytest.approx(loop, rel=1e-12, abs=1e-12)
+            checked += 1
+    assert checked > 40          # instances whose hard rows are feasible (the rest agree on None)

@@ -52,7 +52,7 @@ from ..law.estimator import StateEstimator
 from ..law.nominal import RateCommand, nominal_command
 from ..law.safety_filter import _tightened, certify
 
-PARTS = ("stages", "latency", "sweep", "physics", "lockstep", "osqp")
+PARTS = ("stages", "latency", "sweep", "physics", "lockstep", "osqp", "campaign")
 SCENARIO = "unified"
 SEQ_MOD = 4096
 SEQ_SCALE = 2.0 ** -16
@@ -534,6 +534,33 @@ def bench_lockstep(sim_seconds: float) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------
+# 6. Campaign throughput (sim mode)
+
+
+def bench_campaign(n: int, duration: float, workers=(1, 2)) -> dict:
+    """The same n sim flights (one seed) on a LocalCluster of 1 and of 2 workers, side by side."""
+    import statistics
+
+    from .campaign import run_campaign, read_table, TABLE
+    out = {"flights": n, "duration_s": duration, "runs": {}}
+    for k in workers:
+        with tempfile.TemporaryDirectory() as d:
+            _log(f"  campaign: {n} sim flights of {duration:g} s on {k} worker(s) ...")
+            t0 = time.perf_counter()
+            run_campaign("default", n, 1, Path(d) / "c", workers=k, duration=duration, quiet=True)
+            wall = time.perf_counter() - t0
+            rows = read_table(Path(d) / "c" / TABLE)
+        per = [r["wall_s"] for r in rows]
+        out["runs"][k] = {"wall_s": wall, "flights_per_s": n / wall, "flights_per_s_per_worker": n / wall / k,
+                          "flight_wall_median_s": statistics.median(per), "flight_wall_max_s": max(per),
+                          "passed": sum(r["verdict"] == "pass" for r in rows)}
+    if all(k in out["runs"] for k in (1, 2)):
+        out["speedup_1_to_2"] = out["runs"][1]["wall_s"] / out["runs"][2]["wall_s"]
+        out["projected_1000_flights_min"] = 1000 / out["runs"][2]["flights_per_s"] / 60 * (10.0 / duration)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
 
 
 def machine_info() -> dict:
@@ -646,6 +673,19 @@ def run(args) -> dict:
                 s = res[name][label]
                 print(f"   {name:10s} {label:13s} {s['median_us']:10.1f} {s['p99_us']:10.1f} "
                       f"{s['max_violation']:14.2e} {s['max_distance_to_exact']:16.2e}")
+    if "campaign" in parts:
+        res = bench_campaign(args.campaign_flights, args.campaign_duration)
+        out["campaign"] = res
+        print(f"\n6. campaign throughput: the same {res['flights']} sim flights of {res['duration_s']:g} s "
+              f"(default envelope, seed 1), embedded LocalCluster, cluster start-up included")
+        print(f"   {'workers':>7s} {'wall s':>8s} {'flights/s':>10s} {'per worker':>11s} {'flight median s':>16s} "
+              f"{'flight max s':>13s}")
+        for k, r in res["runs"].items():
+            print(f"   {k:7d} {r['wall_s']:8.1f} {r['flights_per_s']:10.2f} {r['flights_per_s_per_worker']:11.2f} "
+                  f"{r['flight_wall_median_s']:16.2f} {r['flight_wall_max_s']:13.2f}")
+        if "speedup_1_to_2" in res:
+            print(f"   speed-up 1 -> 2 workers: x{res['speedup_1_to_2']:.2f}; 1,000 flights of 10 s on 2 workers: "
+                  f"{res['projected_1000_flights_min']:.1f} min projected (goal <= 10)")
     out["load_after"] = os.getloadavg()
     print(f"\nload average before {' '.join(f'{x:.2f}' for x in out['load_before'])}, "
           f"after {' '.join(f'{x:.2f}' for x in out['load_after'])}")
@@ -663,6 +703,8 @@ def add_parser(sub) -> None:
     b.add_argument("--rates", default="250,500,1000,2000,4000,8000", help="command rates of the sweep (Hz)")
     b.add_argument("--physics-seconds", type=float, default=5.0, help="simulated s per physics measurement")
     b.add_argument("--lockstep-seconds", type=float, default=10.0, help="simulated s of the lockstep flight")
+    b.add_argument("--campaign-flights", type=int, default=40, help="sim flights per campaign run (default 40)")
+    b.add_argument("--campaign-duration", type=float, default=10.0, help="s per campaign flight (default 10)")
     b.add_argument("--parts", help=f"comma-separated subset of {','.join(PARTS)} (default all)")
     b.add_argument("--json", metavar="FILE", help="also write every figure as JSON")
 

@@ -158,6 +158,7 @@ def judge_row(summary: dict, cols: dict) -> dict:
         excess = b.get("excess", b.get("max_excess"))
         row[f"excess_{k}"] = float(excess)
         row[f"unavoidable_{k}"] = float(b.get("unavoidable", 0.0))
+        row[f"unavoidable_inside_{k}"] = float(b.get("unavoidable_inside", 0.0))
         row[f"min_h_{k}"] = float(b["min_h"])
         row[f"time_outside_{k}"] = float(b.get("time_outside", math.nan))
         row[f"started_inside_{k}"] = bool(b["started_inside"])
@@ -174,13 +175,14 @@ def judge_row(summary: dict, cols: dict) -> dict:
 
 
 def finish_row(row: dict) -> dict:
-    """Verdict and worst barrier: each barrier's excess beyond its unavoidable overshoot, over its tolerance."""
+    """Verdict and worst barrier: each barrier's excess beyond its unavoidable overshoot (from a start inside,
+    on the boundary moving outward: the judge's ``unavoidable_inside``), over its tolerance."""
     worst, worst_kind = -math.inf, ""
     for k, tol in TOLERANCE.items():
         e = row.get(f"excess_{k}")
         if e is None or e != e:
             continue
-        ratio = (e - row.get(f"unavoidable_{k}", 0.0)) / tol
+        ratio = (e - row.get(f"unavoidable_inside_{k}", 0.0)) / tol
         if ratio > worst:
             worst, worst_kind = ratio, k
     row["worst_ratio"] = worst if worst_kind else math.nan

@@ -55,7 +55,7 @@ def summarize(rows: list[dict], meta: dict, out: Path) -> dict:
         if not ex:
             continue
         over = [r for r in rows if _finite(r.get(f"excess_{k}"))
-                and r[f"excess_{k}"] - (r.get(f"unavoidable_{k}") or 0.0) > tol]
+                and r[f"excess_{k}"] - (r.get(f"unavoidable_inside_{k}") or 0.0) > tol]
         kinds[k] = {"flights": len(ex), "held": len(ex) - len(over), "tolerance": tol, "unit": UNITS[k],
                     **{f"p{q}": _pct(ex, q) for q in PERCENTILES}, "max": max(ex),
                     "infeasible_steps": sum(r.get("infeasible_steps") or 0 for r in rows
@@ -74,7 +74,7 @@ def summarize(rows: list[dict], meta: dict, out: Path) -> dict:
         "infeasible_steps_started_inside": sum(r.get("infeasible_steps") or 0 for r in inside),
         "flights_below_ground": sum(1 for r in judged if (r.get("below_ground_s") or 0) > 0),
         "worst": [{"flight": r["flight"], "kind": r["worst_kind"], "excess": r[f"excess_{r['worst_kind']}"],
-                   "unavoidable": r.get(f"unavoidable_{r['worst_kind']}") or 0.0, "ratio": r["worst_ratio"],
+                   "unavoidable": r.get(f"unavoidable_inside_{r['worst_kind']}") or 0.0, "ratio": r["worst_ratio"],
                    "profile": r.get("p_profile"), "start": r.get("p_start"), "paper": r.get("p_paper") or "",
                    "verdict": r["verdict"], "replay": replay_command(out, r, mode)} for r in worst],
         "error_messages": dict(errors.most_common(10)),

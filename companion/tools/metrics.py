@@ -245,6 +245,9 @@ class BarrierFigures:
     time_outside: float = 0.0  # s after entry with the state outside its set (distance > 0)
     unavoidable: float = 0.0   # predicted unavoidable overshoot (≥ 0, units of excess), see above
     worst_t: float = math.nan  # time of the row of the largest excess (the columns' time base)
+    # The part of ``unavoidable`` that excess can contain: from stretches that start inside (on the boundary
+    # moving outward).  A verdict credits only this; a stretch that starts outside is judged after entry.
+    unavoidable_inside: float = 0.0
 
 
 def _stretches(scn: Scenario, bs: BarrierSet, kinds: list[str], t: np.ndarray) -> dict[str, list]:
@@ -292,8 +295,10 @@ def barrier_figures(scn: Scenario, profile, cols: dict[str, list[float]]) -> lis
             if i0 == 0:
                 f.started_inside = bool(h[0] >= 0)
             v0 = {"altitude_position": ("vz",), "lateral_position": ("vx", "vy")}.get(k, ())
-            f.unavoidable = max(f.unavoidable, unavoidable_overshoot(k, cfg, tilt_cfg, profile, S[0],
-                                                                     [a[c][i0] for c in v0]))
+            u = unavoidable_overshoot(k, cfg, tilt_cfg, profile, S[0], [a[c][i0] for c in v0])
+            f.unavoidable = max(f.unavoidable, u)
+            if h[0] >= 0:       # a stretch that starts inside: its excess counts from the start, so may reach u
+                f.unavoidable_inside = max(f.unavoidable_inside, u)
             inside = np.flatnonzero(h >= 0)
             if not len(inside):
                 continue

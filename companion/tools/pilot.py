@@ -157,6 +157,7 @@ class Pilot:
         self.mode_result: int | None = None
         self._confirm_after = 0           # heartbeats counted when the mode ACK came
         self._confirm_deadline = 0.0
+        self._confirm_deadline_ms = 0.0
         self._confirmed = False
         # Scenario t = 0: the first tick after OFFBOARD was confirmed ("offboard", MAVSDK-like), or
         # the vehicle's boot ("vehicle": t = time_boot_ms, so a plant started airborne by the same
@@ -403,10 +404,13 @@ class Pilot:
                 self.phase = CONFIRM
                 self._confirm_after = self.heartbeats
                 self._confirm_deadline = now + MODE_CONFIRM_S
+                # ... and as much vehicle time: a lockstep plant on a busy machine runs slower than
+                # the wall clock, and its HEARTBEATs come per vehicle second.
+                self._confirm_deadline_ms = (self._last_ms or 0) + MODE_CONFIRM_S * 1000
             else:
                 self._fail(f"{self.mode_name} refused: DO_SET_MODE COMMAND_ACK {result_name(res)}" if res >= 0
                            else f"{self.mode_name}: no COMMAND_ACK for DO_SET_MODE after {ARM_TRIES} tries")
-        elif self.phase == CONFIRM and now >= self._confirm_deadline:
+        elif self.phase == CONFIRM and now >= self._confirm_deadline and (self._last_ms or 0) >= self._confirm_deadline_ms:
             self._fail(f"DO_SET_MODE was ACCEPTED but no HEARTBEAT within {MODE_CONFIRM_S:g} s showed "
                        f"{self.mode_name} (last base_mode {self.base_mode}, custom_mode {self.custom_mode})")
 
