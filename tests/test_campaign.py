@@ -30,7 +30,10 @@ def run_cli(*args, timeout=240, **kw):
 
 
 def comparable(rows, skip=MEASURED):
-    return [{k: v for k, v in r.items() if k not in skip} for r in rows]
+    """Rows without the machine's measurements, and without empty cells (a table of fewer flights has
+    fewer parameter columns)."""
+    return [{k: v for k, v in r.items() if k not in skip and v is not None and not (isinstance(v, float) and math.isnan(v))}
+            for r in rows]
 
 
 def same_rows(a, b, skip=MEASURED) -> bool:
@@ -231,3 +234,35 @@ def test_lockstep_flights_run_three_processes_over_udp_per_task(tmp_path):
     assert all(r["error"] == "" for r in rows), [r["error"] for r in rows]
     assert all(r["steps"] > 400 for r in rows)          # the companion's records: ~250 Hz for 2 s
     assert all(any(math.isfinite(v) for k, v in r.items() if k.startswith("excess_") and v is not None) for r in rows)
+
+
+def test_the_same_campaign_runs_on_an_existing_dask_cluster(tmp_path, flown):
+    """--scheduler: a real `dask scheduler` and `dask worker` over loopback TCP, as on a user's cluster."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    dask = str(Path(PY).parent / "dask")
+    addr = f"tcp://127.0.0.1:{port}"
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)]
+    try:
+        procs.append(subprocess.Popen([dask, "worker", addr, "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL))
+        out = tmp_path / "cluster"
+        p = run_cli("--n", "4", "--seed", "3", "--out", str(out), "--scheduler", addr, "--duration", DURATION)
+        assert p.returncode == 0, p.stderr
+        assert f"campaign: on {addr}" in p.stderr
+        rows = read_table(out / "flights.parquet")
+        assert same_rows(rows, read_table(flown[0] / "flights.parquet")[:4])
+        # Real-time flights want a worker that owns a machine: refused, saying how to start one.
+        p = run_cli("--n", "1", "--out", str(tmp_path / "rt"), "--scheduler", addr, "--mode", "realtime")
+        assert p.returncode == 2 and "--resources flight_machine=1" in p.stderr
+    finally:
+        for pr in reversed(procs):
+            pr.terminate()
+        for pr in procs:
+            try:
+                pr.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pr.kill()
