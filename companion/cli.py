@@ -43,6 +43,7 @@ def _scenarios(names: list[str]) -> list[str]:
 
 def cmd_sim(args) -> int:
     from .tools import sim   # the composition: imports plant
+    from .tools.progress import Progress
 
     for name in _scenarios(args.scenario):
         scn = load_scenario(name)
@@ -50,14 +51,14 @@ def cmd_sim(args) -> int:
         out = Path(args.out) / scn.name
         out.mkdir(parents=True, exist_ok=True)
 
-        def progress(frac, _n=scn.name):
-            print(f"\r{_n}: {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
-
-        res = sim.run(scn, profile=profile, filtered=not args.no_filter, noise=args.noise,
-                      estimator=args.estimator, duration=args.duration, truth_path=out / "truth.csv",
-                      seed=args.seed, progress=None if args.quiet else progress)
-        if not args.quiet:
-            print("\r", end="", file=sys.stderr)
+        bar = None if args.quiet else Progress(100, scn.name, "%")
+        try:
+            res = sim.run(scn, profile=profile, filtered=not args.no_filter, noise=args.noise,
+                          estimator=args.estimator, duration=args.duration, truth_path=out / "truth.csv",
+                          seed=args.seed, progress=(lambda frac: bar.update(round(frac * 100, 1))) if bar else None)
+        finally:
+            if bar:
+                bar.close()
         s = sim.write_outputs(out, scn, profile, res)
         print(sim.format_summary(s))
         print(f"  -> {out}/truth.csv, summary.md, summary.json\n")

@@ -61,6 +61,11 @@ PILOT_IDS = (245, 190)   # the load generator speaks as an offboard app
 
 
 def _log(msg: str, end: str = "\n") -> None:
+    """Progress on stderr: carriage-return frames on a terminal; in a log only whole lines."""
+    if not sys.stderr.isatty():
+        if end == "":
+            return
+        msg = msg.lstrip("\r").rstrip()
     print(msg, end=end, file=sys.stderr, flush=True)
 
 

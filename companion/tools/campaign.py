@@ -259,7 +259,8 @@ def make_client(scheduler: str | None, workers: int | None, mode: str, quiet: bo
             print(f"campaign: realtime flights run one at a time on this machine (--workers {workers} -> 1)",
                   file=sys.stderr)
         n = 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    # ":0": its HTTP server on a free port (a second campaign on the machine must not warn about 8787).
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
 

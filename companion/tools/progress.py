@@ -30,9 +30,12 @@ class Progress:
         self._last_frac, self._last_t, self.done = -1.0, -1e9, 0.0
         self._bar = None
         if self.tty:
+            import shutil
+
             from tqdm import tqdm
-            self._bar = tqdm(total=total, desc=desc, unit=unit or "it", file=self.stream, dynamic_ncols=True,
-                             leave=False)
+            # A terminal that reports 0 columns (a bare pty) would get an empty bar: assume 80 there.
+            self._bar = tqdm(total=total, desc=desc, unit=unit or "it", file=self.stream, leave=False,
+                             ncols=shutil.get_terminal_size((80, 24)).columns or 80)
 
     def update(self, done: float, note: str = "") -> None:
         done = min(max(done, 0.0), self.total)
