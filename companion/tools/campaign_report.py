@@ -126,10 +126,12 @@ def draw_excess_by_kind(rows: list[dict], path: Path) -> None:
         tol = TOLERANCE[k]
         lo = min(ex + [-tol])
         hi = max(ex + [tol])
-        lin = tol / 10
+        lin = tol        # linear within ± the tolerance: the labels 0 and ±tol stay apart
         ax.set_xscale("symlog", linthresh=lin)
         edges = _symlog_edges(lo, hi, lin)
         ax.hist(ex, bins=edges, color="tab:blue")
+        ax.set_xticks([x for x in ax.get_xticks() if x == 0 or abs(x) >= lin])   # none crowding 0
+        ax.set_xlim(edges[0], edges[-1])
         ax.axvline(tol, color="k", ls="--", lw=1)
         ax.axvline(0.0, color="0.6", lw=0.8)
         held = sum(1 for e in ex if e <= tol)
@@ -173,7 +175,7 @@ def draw_excess_vs_parameters(rows: list[dict], path: Path) -> None:
             labels = sorted({str(r.get(p) or "-") for r in judged})
             xs = [labels.index(str(r.get(p) or "-")) + 0.3 * math.sin(13.7 * r["flight"]) for r in judged]
             ax.set_xticks(range(len(labels)))
-            ax.set_xticklabels(labels, rotation=20, fontsize=7)
+            ax.set_xticklabels(labels, rotation=20, fontsize=7, ha="right")
             pts = list(zip(xs, judged))
         else:
             pts = [(r[p], r) for r in judged if _finite(r.get(p))]
