@@ -155,7 +155,7 @@ def judge_row(summary: dict, cols: dict) -> dict:
     row = {}
     for b in summary["barriers"]:
         k = b["kind"]
-        excess = b.get("excess", b.get("max_excess"))
+        excess = b["excess"]
         row[f"excess_{k}"] = float(excess)
         row[f"unavoidable_{k}"] = float(b.get("unavoidable", 0.0))
         row[f"unavoidable_inside_{k}"] = float(b.get("unavoidable_inside", 0.0))
