@@ -335,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("path")
     rp.set_defaults(func=cmd_report)
 
-    from .tools.bench import add_parser as _bench_parser
+    from .tools.bench_options import add_parser as _bench_parser
     _bench_parser(sub)
     sub.choices["bench"].set_defaults(func=cmd_bench)
     return p
@@ -345,8 +345,8 @@ def main(argv: list[str] | None = None) -> int:
     # Ctrl-C raises KeyboardInterrupt even when started with SIGINT ignored (the background of a
     # non-interactive shell, as CI and supervisors start processes).
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except (ProfileError, ValueError) as e:
         print(f"safety-companion: {e}", file=sys.stderr)
