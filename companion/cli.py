@@ -221,6 +221,12 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_faultproxy(args) -> int:
+    from .tools import faultproxy   # a test tool: UDP only, never parses MAVLink
+
+    return faultproxy.run(args)
+
+
 def _add_vehicle_session_args(p) -> None:
     """What an offboard app (fly, identify) needs to reach, arm and keep a vehicle."""
     p.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
@@ -334,6 +340,24 @@ def build_parser() -> argparse.ArgumentParser:
                         "or a campaign directory")
     rp.add_argument("path")
     rp.set_defaults(func=cmd_report)
+
+    fp = sub.add_parser("faultproxy", help="a UDP relay between two sides that loses, delays, jitters, reorders "
+                        "and duplicates datagrams (per direction, seeded)",
+                        description="a->b: received on side a, sent from side b; b->a the other way.")
+    fp.add_argument("--a", required=True, metavar="SPEC", help="side a: udpin:HOST:PORT (bind, answer the sender) "
+                    "or udpout:HOST:PORT (send there), e.g. the vehicle's udpout:127.0.0.1:14560")
+    fp.add_argument("--b", required=True, metavar="SPEC", help="side b, e.g. udpin:127.0.0.1:14561 for the companion")
+    for name, meta, what in (("loss", "P", "share 0..1 of datagrams dropped"),
+                             ("delay", "MS", "constant one-way delay, ms"),
+                             ("jitter", "MS", "extra delay uniform in 0..MS ms (reorders by itself)"),
+                             ("reorder", "P", "share 0..1 held back behind the next datagram"),
+                             ("duplicate", "P", "share 0..1 sent twice")):
+        fp.add_argument(f"--{name}", metavar=meta, help=f"{what}, both directions")
+        for d in ("ab", "ba"):
+            fp.add_argument(f"--{name}-{d}", metavar=meta, help=f"the same, {d[0]}->{d[1]} only (wins over --{name})")
+    fp.add_argument("--seed", metavar="S", help="seed of every random draw (default: a random one, said at start)")
+    fp.add_argument("--stats-every", metavar="S", help="print the counters every S s (default: only at exit)")
+    fp.set_defaults(func=cmd_faultproxy)
 
     from .tools.bench_options import add_parser as _bench_parser
     _bench_parser(sub)
