@@ -180,3 +180,37 @@ def test_selection_update_equals_filterpys_update():
         ref.update(z.reshape(-1, 1), R=R, H=H)
         assert np.abs(est.kf.x - ref.x).max() < 1e-12, kind
         assert np.abs(est.kf.P - ref.P).max() < 1e-12, kind
+
+
+def _hover_estimator():
+    est = StateEstimator(PROFILE, noise_scale=1.0)
+    m, g = PROFILE.frame.mass, PROFILE.frame.gravity
+    est.update_position(0.0, (0.0, 0.0, -3.0), (0.0, 0.0, 0.0))
+    est.update_attitude(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert est.ready
+    return est, m * g
+
+
+@pytest.mark.parametrize("t_act, ms_under_new", [(None, 4), (0.0, 4), (0.002, 2), (0.0035, 0.5), (0.01, 0)])
+def test_a_command_acts_from_the_vehicle_time_it_takes_effect(t_act, ms_under_new):
+    """Real time: a command reaches the autopilot a few ms after its tick; the model's input switches
+    then, not at the tick.  The rate loop is the autopilot's discrete one (1 kHz, Kω = 20/s):
+    p = 1 − (1 − Kω/1000)ⁿ after n ms of a 1 rad/s request from rest."""
+    est, hover = _hover_estimator()
+    est.command_sent(hover, (1.0, 0.0, 0.0), t_act)
+    before = est.state()
+    p = est.state_at(0.004).omega[0]
+    kw = PROFILE.rate_gain[0]
+    assert p == pytest.approx(1.0 - (1.0 - kw / 1000.0) ** ms_under_new, abs=1e-12)
+    assert est.state() == before                 # a prediction for the QPs changes nothing
+    est.update_attitude(0.004, (0.0, 0.0, 0.0), (p, 0.0, 0.0))   # the filter itself switches there too
+    est.update_position(0.004, (0.0, 0.0, -3.0), (0.0, 0.0, 0.0))
+    assert est.state().omega[0] == pytest.approx(p, abs=2e-3)
+
+
+def test_a_later_command_supersedes_one_still_in_flight():
+    est, hover = _hover_estimator()
+    est.command_sent(hover, (1.0, 0.0, 0.0), 0.003)
+    est.command_sent(hover, (-1.0, 0.0, 0.0), 0.002)   # sent later, acts earlier: the first never acts
+    kw = PROFILE.rate_gain[0]
+    assert est.state_at(0.004).omega[0] == pytest.approx(-(1.0 - (1.0 - kw / 1000.0) ** 2), abs=1e-12)

@@ -108,3 +108,25 @@ def test_barrier_parameters_round_trip_and_validate():
     assert len(names) == len(set(names)) and all(len(n) <= 16 for n in names)
     for n in names:
         bs.get_param(n)
+
+
+@pytest.mark.parametrize("omega, nominal_p", [((30.0, 0.0, 0.0), 40.0), ((-30.0, 0.0, 0.0), -40.0),
+                                              ((0.0, 31.0, 0.0), 0.0)])
+def test_safe_rates_are_within_what_the_vehicle_accepts(omega, nominal_p):
+    """A vehicle rejects a body rate beyond MAX_BODY_RATE (then it flies on its previous command): the
+    torque QP keeps the rate requests its torques map to within it, as constraints (not a clip)."""
+    from companion.law.nominal import RateCommand
+    from companion.law.safety_filter import certify
+    from mavlink_msgs.messages import MAX_BODY_RATE
+    bs = BarrierSet(PROFILE, ())
+    state = level_state(omega=omega)
+    nominal = RateCommand(MODEL.mass * MODEL.gravity, nominal_p, 40.0 if omega[1] else 0.0, 0.0)
+    # Without the limit the torques would be reachable (|τ| ≤ 20 N·m) and the rates beyond it.
+    tau = rates_to_torques((nominal.p, nominal.q, nominal.r), omega, MODEL.inertia, PROFILE.rate_gain)
+    assert max(abs(tau[0]), abs(tau[1])) <= 20.0 and max(abs(nominal.p), abs(nominal.q)) > MAX_BODY_RATE
+    safe, rec = certify(state, nominal, bs, PROFILE, MODEL)
+    assert abs(safe.p) <= MAX_BODY_RATE + 1e-9 and abs(safe.q) <= MAX_BODY_RATE + 1e-9
+    assert rec.torque_status == "optimal" and rec.intervened
+    # The closest acceptable request: on the limit, on the nominal's side.
+    bound = math.copysign(MAX_BODY_RATE, nominal.p if abs(nominal.p) > MAX_BODY_RATE else nominal.q)
+    assert (safe.p if abs(nominal.p) > MAX_BODY_RATE else safe.q) == pytest.approx(bound, abs=1e-9)

@@ -8,6 +8,9 @@ Thrust crosses MAVLink normalised (0..1); the profile's thrust curve maps it to 
 """
 from __future__ import annotations
 
+from mavlink_msgs.messages import MAX_BODY_RATE
+
+from .qp import LinearConstraint
 from .state import Vec3
 
 
@@ -28,3 +31,18 @@ def torques_to_rates(tau: Vec3, omega: Vec3, inertia: Vec3, gain: Vec3) -> Vec3:
     """The rate request that makes the rate loop produce ``tau`` now (inverse of the above)."""
     g = gyroscopic(omega, inertia)
     return tuple(omega[i] + (tau[i] - g[i]) / (inertia[i] * gain[i]) for i in range(3))
+
+
+def rate_limit_constraints(omega: Vec3, inertia: Vec3, gain: Vec3, rate_max: float = MAX_BODY_RATE) -> list[LinearConstraint]:
+    """Hard rows of the torque QP: the roll and pitch rate requests that produce (τx, τy) stay within
+    ±rate_max, the most a vehicle accepts (a request beyond it is rejected whole, and the vehicle then
+    flies on its previous command).  Affine in τ through the bridge: Ω_cmd,i = Ω_i + (τ_i − g_i)/(I_i Kω_i)."""
+    g = gyroscopic(omega, inertia)
+    rows = []
+    for i, name in ((0, "p"), (1, "q")):
+        k = inertia[i] * gain[i]
+        lo, hi = k * (-rate_max - omega[i]) + g[i], k * (rate_max - omega[i]) + g[i]
+        e = (1.0, 0.0) if i == 0 else (0.0, 1.0)
+        rows += [LinearConstraint(e, -lo, 0, f"|{name}_cmd|<=max"),
+                 LinearConstraint((-e[0], -e[1]), hi, 0, f"|{name}_cmd|<=max")]
+    return rows

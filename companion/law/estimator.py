@@ -105,6 +105,7 @@ DIST_ANG_NOISE = 1e-5     # rad/s³ /√Hz, random walk of δ
 KINEMATIC_NOISE = 1e-4     # on the pure integrators r, η (rounding; their models are exact)
 RATE_LOOP_HZ = 1000.0      # the autopilot's rate-loop rate (plant: physics rate; PX4: ~1 kHz)
 MAX_STEP = 0.01            # s, longest prediction sub-step
+ACT_QUANTUM = 5e-4         # s: a command's act time is rounded to this (the plant's rate loop runs at 1 kHz)
 REINIT_GAP = 0.5           # s, a longer silence re-initialises the filter
 INIT_DIST_SIGMA = (2.0, 5.0)   # prior 1-σ of d (m/s²) and δ (rad/s²)
 R_FLOOR = 1e-4             # a noise-free plant still needs a well-conditioned filter
@@ -165,14 +166,30 @@ class StateEstimator:
         self._have = {"pos": False, "att": False}
         self._last = {"pos": -math.inf, "att": -math.inf}            # newest timestamp per kind
         self._pending: dict[str, np.ndarray] = {}
+        self._queue: list[tuple[float, tuple]] = []   # (vehicle time it acts, (F, rates)) of commands in flight
         self._pending_t = 0.0
         self._reset_prior()
 
     # -- inputs ---------------------------------------------------------------------------
-    def command_sent(self, F: float, rates: tuple[float, float, float]) -> None:
-        """The command the companion just sent: the model's known input from now on."""
+    def command_sent(self, F: float, rates: tuple[float, float, float], t_act: float | None = None) -> None:
+        """The command the companion just sent: the model's known input from vehicle time ``t_act``
+        on (None, or not after the estimate's time: from now on).
+
+        In real time a command reaches the autopilot a few ms after the tick it answers, and a
+        second one (the answer to the commander's nominal) can follow within the same tick; taking
+        each as the input from the tick on, as lockstep does, made the model wrong by a changing
+        input and the truth left a lateral set by 18-60 mm while the estimate said inside (README,
+        "Real time")."""
         self._flush()      # measurements so far were taken under the previous command
-        self.F_cmd, self.rates_cmd = float(F), (float(rates[0]), float(rates[1]), float(rates[2]))
+        cmd = (float(F), (float(rates[0]), float(rates[1]), float(rates[2])))
+        if t_act is None or self.t is None or t_act <= self.t:
+            self.F_cmd, self.rates_cmd = cmd
+            self._queue.clear()
+            return
+        t_act = round(t_act / ACT_QUANTUM) * ACT_QUANTUM    # few distinct sub-steps: Q stays cached
+        while self._queue and self._queue[-1][0] >= t_act:  # a later command supersedes
+            self._queue.pop()
+        self._queue.append((t_act, cmd))
 
     def update_position(self, t: float, pos, vel) -> bool:
         """LOCAL_POSITION_NED at vehicle time t (s): accepted (True) or counted and ignored."""
@@ -243,8 +260,7 @@ class StateEstimator:
         if self.t is None:
             self.t = t
         else:
-            self._predict(t - self.t)
-            self.t = t
+            self._predict_to(t)
         fresh = [k for k in pend if not self._have[k]]
         for k in fresh:            # first measurement of its kind: take it as the estimate
             rows = self._rows[k]
@@ -303,8 +319,34 @@ class StateEstimator:
         self.kf.P = np.diag([100.0] * 12 + [INIT_DIST_SIGMA[0] ** 2] * 3 + [INIT_DIST_SIGMA[1] ** 2] * 3)
         self.t = None
         self._have = {"pos": False, "att": False}
+        self._queue = []
+
+    def state_at(self, t: float) -> VehicleState:
+        """The estimate predicted to vehicle time t (≥ its own) under the commands sent, without
+        changing the filter: what a command computed now will act on (design.md §5)."""
+        self._flush()
+        if self.t is None or t <= self.t:
+            return self.state()
+        saved = (self._xv.copy(), self.kf.P.copy(), self.t, self.F_cmd, self.rates_cmd, list(self._queue))
+        self._predict_to(t)
+        out = self.state()
+        x, P, self.t, self.F_cmd, self.rates_cmd, self._queue = saved
+        self._xv[:] = x
+        self.kf.P = P
+        return out
 
     # -- model ------------------------------------------------------------------------------
+    def _predict_to(self, t: float) -> None:
+        """Predict from self.t to t, switching the input where a command in flight takes effect."""
+        q = self._queue
+        while q and q[0][0] <= t:
+            t_act, (F, rates) = q.pop(0)
+            self._predict(t_act - self.t)
+            self.t = max(self.t, t_act)
+            self.F_cmd, self.rates_cmd = F, rates
+        self._predict(t - self.t)
+        self.t = t
+
     def _predict(self, dt: float) -> None:
         if dt <= 0.0:
             return

@@ -31,7 +31,7 @@ from . import qp
 from .actuation import torque_input_constraints
 from .qp import thrust_input_constraints
 from .barriers import barrier_constraint
-from .bridge import rates_to_torques, torques_to_rates
+from .bridge import rate_limit_constraints, rates_to_torques, torques_to_rates
 from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
 from .nominal import RateCommand
 from .state import Model, VehicleState
@@ -118,7 +118,9 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     lat = barriers.active(LATERAL_KINDS)
     lat_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model, F=F_star) for b in lat]
     in_cons, tau_z = torque_input_constraints(profile, F_star, tau_nom[2])
-    cons_M = list(in_cons) + [
+    # The rate requests the safe torques map to must be ones the vehicle accepts: constraints, not a clip.
+    in_cons = list(in_cons) + rate_limit_constraints(state.omega, model.inertia, profile.rate_gain)
+    cons_M = in_cons + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(lat, lat_c)]
     res_M = qp.solve_projection((tau_nom[0], tau_nom[1]), cons_M, backend=backend)
     M = res_M.u
