@@ -10,11 +10,24 @@ values with the simulated time and is asked, at physics rate, for the thrust and
   refused unless a setpoint arrived within the setpoint timeout.  Body rates go to the rate loop
   (an ignored axis is commanded to zero); a quaternion goes through the attitude P loop, with any
   valid body rates as feed-forward; ``thrust`` maps to newtons through the profile's thrust curve.
-* Setpoint timeout: no setpoint for ``setpoint_timeout`` s (sim time) → level hover hold, with a
-  STATUSTEXT; the next setpoint resumes offboard control, with another.
-* Level hover hold: attitude level at the yaw held when the hold began; thrust m(g + k_vz·vz)/R33,
-  which hovers and damps the vertical speed (horizontal drift is not corrected, like ALT_HOLD).
-  Landed (z = 0) the hold idles the motors: only a setpoint takes the vehicle off.
+* Setpoint timeout (PX4: COM_OF_LOSS_T): no setpoint for ``setpoint_timeout`` s (sim time) in OFFBOARD
+  → the offboard-loss failsafe COM_OBL_RC_ACT, as PX4 v1.14+ (failsafe.cpp ``checkModeFallback``):
+  0 Position mode (PX4's default) and 5 Hold brake to a stop and hold the point where they stopped
+  (the position hold below), at the altitude held; 1 Altitude mode levels and holds altitude (it
+  drifts horizontally); 4 Land brakes, descends at MPC_LAND_SPEED and disarms COM_DISARM_LAND s after
+  touchdown; 2 Stabilized, 3 Return, 6 Terminate and 7 Disarm are not emulated: Hold, and the
+  STATUSTEXT says so.  HEARTBEAT.custom_mode shows the failsafe's mode (POSCTL main 3, ALTCTL main
+  2, AUTO.LOITER main 4 sub 3, AUTO.LAND main 4 sub 6: px4_custom_mode.h) while the intended mode
+  stays OFFBOARD; like PX4's mode fallback (ClearCondition::WhenConditionClears) the failsafe clears
+  when setpoints come again, and OFFBOARD resumes.  PX4 emulated with manual control present (what
+  the parameter is for); without RC, PX4 replaces actions 0–2 by NAV_RCL_ACT's.
+* Brake: the lean demand is −BRAKE_GAIN·v (|a| ≤ XY_ACC_MAX) until the horizontal speed is below
+  BRAKE_CAPTURE_V; only then is the hold point captured, so the hold does not pull the vehicle back
+  to where the failsafe began.
+* Level hover hold (every other mode, and before the first setpoint): attitude level at the yaw
+  held when the hold began; thrust m(g + k_vz·vz)/R33, which hovers and damps the vertical speed
+  (horizontal drift is not corrected).  Landed (z = 0) the hold idles the motors: only a setpoint
+  takes the vehicle off.
 * Rate loop, at physics rate with the true body rates: τ = I·Kω·(Ω_cmd − Ω) + Ω × IΩ (design.md §3,
   the gyroscopic term of eq:omega_accel cancelled), so each axis follows Ω̇ = Kω(Ω_cmd − Ω).
 
@@ -31,8 +44,15 @@ ArduCopter GUIDED (``dialect="ardupilot"``), as ArduCopter/mode_guided.cpp and G
   target that moves at that rate (a P loop on it, a P loop on vertical speed, tilt compensated).
 * GUIDED without a target, and after an invalid one (partial rates, thrust ignored, bad quaternion:
   ArduCopter's ``mode_guided.init(true)``), holds position (level position + altitude hold).
-* GUID_TIMEOUT without a target: level at the current yaw, climb rate 0 (altitude held), as
-  ModeGuided::angle_control_run; the next target resumes.
+* GUID_TIMEOUT without a target: level at the current yaw, climb rate 0 (altitude held) and the
+  horizontal speed left alone, as ModeGuided::angle_control_run; it stays GUIDED and armed and says
+  nothing (measured on ArduCopter V4.8.0-dev, peers.md: the plant writes it to its log only, a
+  :class:`Quiet` message); the next target resumes.
+* Boot: STABILIZE (INITIAL_MODE's default).  With :meth:`Autopilot.delay_ready` (``--ready-delay``)
+  a ground start is not ready for ``ready_delay`` s of sim time: arming is refused (COMMAND_ACK
+  FAILED, as GCS_MAVLINK's arm handler answers a failed arm, and "PreArm: ..."), a mode change is
+  accepted but lost, because at "ArduPilot Ready" the mode is set to STABILIZE again (measured,
+  peers.md).  Without it (the default) the vehicle is ready at boot.
 """
 from __future__ import annotations
 
@@ -55,6 +75,38 @@ XY_P, XY_D = 1.0, 2.0    # position hold: 1/s², 1/s (critically damped)
 XY_ACC_MAX = 3.0         # m/s²: position hold lean limit (≈ 17°)
 TAKEOFF_DONE = 0.9       # the takeoff is "complete" at this fraction of its altitude
 OFFBOARD_MAX_GAP = 0.5   # s: PX4 wants a setpoint stream faster than 2 Hz
+BRAKE_GAIN = 4.0         # 1/s: braking lean demand per m/s (≈ ½ the attitude loop's bandwidth)
+BRAKE_CAPTURE_V = 0.05   # m/s: below this horizontal speed the brake captures its hold point
+ARDUCOPTER_STABILIZE = 0
+READY_TEXT = "ArduPilot Ready"
+NOT_READY_TEXT = "PreArm: System not initialised"
+
+# PX4 custom modes (px4_custom_mode.h: main << 16 | sub << 24) a failsafe shows.
+PX4_POSCTL = 3 << 16
+PX4_ALTCTL = 2 << 16
+PX4_AUTO_LOITER = 4 << 16 | 3 << 24
+PX4_AUTO_LAND = 4 << 16 | 6 << 24
+# COM_OBL_RC_ACT → (name, law, custom_mode) for the actions emulated; the rest fall back to Hold.
+OFFBOARD_LOSS = {
+    0: ("Position mode", "brake", PX4_POSCTL),
+    1: ("Altitude mode", "levelclimb", PX4_ALTCTL),
+    4: ("Land mode", "land", PX4_AUTO_LAND),
+    5: ("Hold mode", "brake", PX4_AUTO_LOITER),
+}
+NOT_EMULATED = {2: "Stabilized", 3: "Return mode", 6: "Terminate", 7: "Disarm"}
+
+
+class Quiet(str):
+    """A message for the plant's own log only: the emulated autopilot says nothing on the link."""
+
+
+def offboard_loss_action(value: float) -> tuple[str, str, int, str]:
+    """COM_OBL_RC_ACT → (action name, law, custom_mode shown, note for what is not emulated)."""
+    n = int(value)
+    if n in OFFBOARD_LOSS:
+        return (*OFFBOARD_LOSS[n], "")
+    name, law, mode = OFFBOARD_LOSS[5]
+    return name, law, mode, f"; {NOT_EMULATED.get(n, str(n))} is not emulated: Hold instead"
 
 
 def clamp(v: float, lo: float, hi: float) -> float:
@@ -84,8 +136,8 @@ class Dialect:
 DIALECTS = {
     # PX4: OFFBOARD = main 6; boot mode AUTO.LOITER (main 4, sub 3), what MAVSDK's offboard stop() selects.
     "px4": Dialect("px4", mavlink.MAV_AUTOPILOT_PX4, 6 << 16, 4 << 16 | 3 << 24),
-    # ArduCopter (ArduCopter/mode.h): GUIDED = 4, LOITER = 5.
-    "ardupilot": Dialect("ardupilot", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 4, 5),
+    # ArduCopter (ArduCopter/mode.h): GUIDED = 4; boot in STABILIZE = 0 (INITIAL_MODE's default).
+    "ardupilot": Dialect("ardupilot", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 4, ARDUCOPTER_STABILIZE),
 }
 
 
@@ -143,6 +195,10 @@ class Autopilot:
         self.stream_start = -math.inf         # sim time the current setpoint stream began (no gap > 0.5 s)
         self.thrust_n = 0.0                   # newtons of the last setpoint that set thrust
         self.timed_out = False                # a timeout was announced and not yet resolved
+        self.failsafe: tuple[str, str, int, str] | None = None   # PX4: the offboard-loss action running
+        self._touchdown: float | None = None  # PX4 Land failsafe: sim time it reached the ground
+        self.ready = True                     # ArduCopter: "ArduPilot Ready" said (see delay_ready)
+        self.ready_at = 0.0
         self.hold_yaw: float | None = None
         # ArduCopter: "flying" (may take attitude targets), the takeoff, and the thrust semantics.
         self.flying = airborne
@@ -153,6 +209,12 @@ class Autopilot:
         self._pos_ref: list | None = None     # position-hold target (x, y, z); None: capture
         self._last_t: float | None = None
         self._refresh()
+
+    def delay_ready(self, seconds: float) -> None:
+        """ArduCopter: not ready until sim time ``seconds`` (a ground start only: one that starts
+        airborne has booted long ago)."""
+        if self.ardupilot and seconds > 0.0 and not self.armed:
+            self.ready, self.ready_at = False, seconds
 
     @property
     def setpoint_timeout(self) -> float:
@@ -174,6 +236,8 @@ class Autopilot:
                 self._q_target = quat_normalize(sp.q)
         elif self.ardupilot and self.offboard and self.timed_out:
             self._law = "levelclimb"   # GUID_TIMEOUT: level, climb rate 0
+        elif self.failsafe is not None and self.offboard:
+            self._law = self.failsafe[1]   # PX4 offboard loss: COM_OBL_RC_ACT
         elif self.ardupilot and self.offboard and (self.flying or self.takeoff_z is not None):
             self._law = "poshold"      # GUIDED without a target: hold position (and the takeoff)
         else:
@@ -185,6 +249,13 @@ class Autopilot:
         return self.dialect.is_offboard(self.custom_mode)
 
     @property
+    def heartbeat_mode(self) -> int:
+        """custom_mode as HEARTBEAT shows it: PX4 shows the failsafe's mode (its nav_state)."""
+        if self.failsafe is not None and self.armed and self.offboard:
+            return self.failsafe[2]
+        return self.custom_mode
+
+    @property
     def base_mode(self) -> int:
         m = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         return m | mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else m
@@ -193,9 +264,11 @@ class Autopilot:
         if not want and self.armed and not on_ground and not force:
             # PX4 and ArduCopter refuse to disarm in flight unless forced (param2 = 21196).
             return mavlink.MAV_RESULT_DENIED, "disarm refused: in flight (force with param2=21196)"
+        if want and not self.ready:
+            return mavlink.MAV_RESULT_FAILED, NOT_READY_TEXT
         self.armed = want
         if not want:
-            self.hold_yaw = None
+            self.hold_yaw, self.failsafe, self._touchdown = None, None, None
             if self.ardupilot:
                 self.flying, self.takeoff_z, self.setpoint = False, None, None
         self._refresh()
@@ -215,6 +288,10 @@ class Autopilot:
             # Entering (or leaving) GUIDED starts from a position hold: old targets are void.
             self.setpoint, self.timed_out, self.takeoff_z = None, False, None
             self._pos_ref, self.hold_yaw = None, None
+        if self.failsafe is not None:
+            # PX4: a mode switch during a failsafe is the user taking over; it ends the failsafe.
+            self.failsafe, self.timed_out, self._touchdown = None, False, None
+            self._pos_ref, self._z_ref, self.hold_yaw = None, None, None
         self.custom_mode = custom_mode
         self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
@@ -267,8 +344,18 @@ class Autopilot:
             self.thrust_n = self.profile.thrust_curve.to_newtons(sp.thrust, self.thrust_max)
         resumed = self.timed_out
         self.timed_out = False
+        if not resumed:
+            self._refresh()
+            return None
+        if self.ardupilot:
+            self._refresh()
+            return Quiet("setpoints resumed: following SET_ATTITUDE_TARGET")
+        # PX4: the offboard signal is back, the mode fallback clears (WhenConditionClears): OFFBOARD.
+        was = self.failsafe
+        self.failsafe, self._touchdown, self._pos_ref, self._z_ref = None, None, None, None
         self._refresh()
-        return "setpoints resumed: following SET_ATTITUDE_TARGET" if resumed else None
+        return ("setpoints resumed: following SET_ATTITUDE_TARGET"
+                + (f" (OFFBOARD again, {was[0]} failsafe cleared)" if was else ""))
 
     def _ardupilot_thrust(self, sp: AttitudeTarget) -> None:
         """GCS_MAVLINK_Copter SET_ATTITUDE_TARGET: throttle (GUID_OPTIONS bit 3) or a climb rate."""
@@ -303,17 +390,28 @@ class Autopilot:
         dt = 0.0 if self._last_t is None else t - self._last_t
         self._last_t = t
         msg = None
+        if not self.ready and t >= self.ready_at - 1e-9:
+            # ArduCopter's init ends by setting INITIAL_MODE: a mode chosen before is lost.
+            self.ready = True
+            self.set_mode(ARDUCOPTER_STABILIZE, t)
+            return READY_TEXT
         if (self.armed and self.offboard and self.setpoint is not None and not self.timed_out
                 and not self._fresh(t)):
             self.timed_out = True
             self.hold_yaw = None
             self._z_ref = None
-            self._refresh()
+            self._pos_ref = None
             if self.ardupilot:
-                msg = f"GUID_TIMEOUT ({self.setpoint_timeout:g} s): level, holding altitude"
+                msg = Quiet(f"GUID_TIMEOUT ({self.setpoint_timeout:g} s): level, holding altitude, not position")
             else:
-                msg = f"setpoint timeout ({self.setpoint_timeout:g} s): holding level hover"
-        if not self.ardupilot or s is None:
+                n = self.params["COM_OBL_RC_ACT"]
+                self.failsafe = offboard_loss_action(n)
+                msg = (f"Failsafe activated: setpoint timeout ({self.setpoint_timeout:g} s, COM_OF_LOSS_T): "
+                       f"{self.failsafe[0]} (COM_OBL_RC_ACT {n:g}){self.failsafe[3]}")
+            self._refresh()
+        if not self.ardupilot:
+            return msg or self._land_update(t, s)
+        if s is None:
             return msg
         on_ground = s[2] >= 0.0
         if self.takeoff_z is not None:
@@ -335,15 +433,69 @@ class Autopilot:
             self._z_ref = clamp(self._z_ref + vz * dt, s[2] - ALT_LEASH, s[2] + ALT_LEASH)
         return msg
 
+    def _land_update(self, t: float, s) -> str | None:
+        """PX4 Land failsafe: disarm COM_DISARM_LAND s after touchdown (the land detector's job)."""
+        if self._law != "land" or s is None:
+            return None
+        if s[2] < 0.0:
+            self._touchdown = None
+            return None
+        if self._touchdown is None:
+            self._touchdown = t
+        wait = self.params["COM_DISARM_LAND"]
+        if wait < 0.0 or t - self._touchdown < wait - 1e-9:
+            return None
+        self.arm(False, False, True)
+        return f"landed: disarmed after {wait:g} s on the ground (COM_DISARM_LAND)"
+
     # -- control at physics rate ---------------------------------------------------------
-    def _vertical(self, s, z_ref: float, vz_ff: float) -> float:
-        """Thrust (N) of the altitude/vertical-speed P loops, tilt compensated (NED: z down)."""
-        up = self.params["WPNAV_SPEED_UP"] / 100.0
-        dn = abs(self.params["WPNAV_SPEED_DN"]) / 100.0
-        vz_t = clamp(vz_ff + ALT_P * (z_ref - s[2]), -up, dn)
+    def _climb_limits(self) -> tuple[float, float]:
+        """(fastest climb, fastest descent), m/s, of the altitude hold."""
+        if self.ardupilot:
+            return self.params["WPNAV_SPEED_UP"] / 100.0, abs(self.params["WPNAV_SPEED_DN"]) / 100.0
+        return self.params["MPC_Z_VEL_MAX_UP"], self.params["MPC_Z_VEL_MAX_DN"]
+
+    def _vertical(self, s, z_ref: float | None, vz_ff: float) -> float:
+        """Thrust (N) of the altitude/vertical-speed P loops, tilt compensated (NED: z down).
+        z_ref None: track the vertical speed vz_ff alone (the Land descent)."""
+        up, dn = self._climb_limits()
+        vz_t = vz_ff if z_ref is None else clamp(vz_ff + ALT_P * (z_ref - s[2]), -up, dn)
         a = VZ_P * (vz_t - s[5])
         r33 = max(HOLD_MIN_R33, 1.0 - 2.0 * (s[7] * s[7] + s[8] * s[8]))
         return max(0.0, self.mass * (self.gravity - a) / r33)
+
+    def _horizontal(self, s, ref) -> tuple[float, float]:
+        """Lean demand (world NE acceleration, |a| ≤ XY_ACC_MAX): PD on the hold point ``ref``, or,
+        with no hold point, brake on the speed alone."""
+        if ref is None:
+            ax, ay = -BRAKE_GAIN * s[3], -BRAKE_GAIN * s[4]
+        else:
+            ax = XY_P * (ref[0] - s[0]) - XY_D * s[3]
+            ay = XY_P * (ref[1] - s[1]) - XY_D * s[4]
+        a = math.hypot(ax, ay)
+        k = XY_ACC_MAX / a if a > XY_ACC_MAX else 1.0       # the lean limit is on the total tilt
+        return ax * k, ay * k
+
+    def _lean(self, s, quat, rates, ax: float, ay: float):
+        """Torques that tilt toward the lean giving world acceleration (ax, ay) at the held yaw."""
+        c, sn = math.cos(self.hold_yaw), math.sin(self.hold_yaw)
+        g = self.gravity
+        q_t = euler_to_quat((-ax * sn + ay * c) / g, -(ax * c + ay * sn) / g, self.hold_yaw)
+        cmd = attitude_error_rates(quat, q_t, self.attitude_gain)
+        return rate_loop(cmd, rates, self.inertia, self.rate_gain)
+
+    def _brake_demand(self, s, quat, rates):
+        """PX4 failsafe Position/Hold/Land: brake, capture the hold point once slow, hold it."""
+        if self._z_ref is None:
+            self._z_ref = s[2]
+        if self._pos_ref is None and math.hypot(s[3], s[4]) < BRAKE_CAPTURE_V:
+            self._pos_ref = [s[0], s[1], s[2]]
+        tau = self._lean(s, quat, rates, *self._horizontal(s, self._pos_ref))
+        if s[2] >= 0.0:
+            return 0.0, tau        # on the ground: motors at idle (Land: until the disarm), as the hover hold
+        if self._law == "brake":
+            return self._vertical(s, self._z_ref, 0.0), tau
+        return self._vertical(s, None, self.params["MPC_LAND_SPEED"]), tau
 
     def _thrust(self, s) -> float:
         mode = self._thrust_mode
@@ -388,13 +540,9 @@ class Autopilot:
                 ref = self._pos_ref = [s[0], s[1], s[2] if self.takeoff_z is None else self.takeoff_z]
             elif self.takeoff_z is not None:
                 ref[2] = self.takeoff_z
-            ax = clamp(XY_P * (ref[0] - s[0]) - XY_D * s[3], -XY_ACC_MAX, XY_ACC_MAX)
-            ay = clamp(XY_P * (ref[1] - s[1]) - XY_D * s[4], -XY_ACC_MAX, XY_ACC_MAX)
-            c, sn = math.cos(self.hold_yaw), math.sin(self.hold_yaw)
-            g = self.gravity
-            q_t = euler_to_quat((-ax * sn + ay * c) / g, -(ax * c + ay * sn) / g, self.hold_yaw)
-            cmd = attitude_error_rates(quat, q_t, self.attitude_gain)
-            return self._vertical(s, ref[2], 0.0), rate_loop(cmd, rates, self.inertia, self.rate_gain)
+            return self._vertical(s, ref[2], 0.0), self._lean(s, quat, rates, *self._horizontal(s, ref))
+        if law in ("brake", "land"):
+            return self._brake_demand(s, quat, rates)
         # Level hover hold (no offboard mode, no setpoint yet, or setpoint timeout).
         cmd = attitude_error_rates(quat, level_quat(self.hold_yaw), self.attitude_gain)
         if s[2] >= 0.0:

@@ -17,7 +17,7 @@ from mavlink_msgs.link import Link
 from mavlink_msgs.profile import ProfileError, load_profile
 from mavlink_msgs.scenario import load_scenario
 
-from .autopilot import DIALECTS
+from .autopilot import DIALECTS, offboard_loss_action
 from .dynamics import State
 from .node import COMPONENT_ID, SYSTEM_ID, Node
 from .truth import TruthLog
@@ -81,6 +81,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--offboard-warmup", type=float, default=0.0, metavar="S",
                    help="px4: OFFBOARD engages only after a > 2 Hz setpoint stream of S s (PX4 documents ~1 s; "
                    "default 0: one recent setpoint)")
+    p.add_argument("--ready-delay", type=float, default=0.0, metavar="S",
+                   help="ardupilot: s of sim time before \"ArduPilot Ready\"; until then arming is refused, and "
+                   "at Ready the mode becomes STABILIZE whatever was chosen before (ArduCopter does; default 0: "
+                   "ready at boot)")
     p.add_argument("--truth-log", metavar="FILE.csv")
     p.add_argument("--duration", type=_positive, help="exit after this many simulated seconds")
     p.add_argument("--speed", type=_positive, default=1.0, help="real-time factor (default 1)")
@@ -108,11 +112,16 @@ def build(args):
     wind = Wind(w.force, w.gust, w.gust_tau, seed) if w else Wind(seed=seed)
     if not (math.isfinite(args.offboard_warmup) and args.offboard_warmup >= 0):
         raise ValueError(f"--offboard-warmup must be >= 0, got {args.offboard_warmup}")
+    if not (math.isfinite(args.ready_delay) and args.ready_delay >= 0):
+        raise ValueError(f"--ready-delay must be >= 0, got {args.ready_delay}")
+    if args.ready_delay > 0 and args.dialect != "ardupilot":
+        raise ValueError("--ready-delay emulates ArduPilot's boot: it needs --dialect ardupilot")
     if args.rate_hz > args.physics_hz:
         raise ValueError(f"--rate-hz {args.rate_hz} exceeds --physics-hz {args.physics_hz}")
     vehicle = Vehicle(profile, state, physics_hz=args.physics_hz, rate_hz=args.rate_hz, seed=seed,
                       noise_scale=noise, wind=wind, setpoint_timeout=args.setpoint_timeout, dialect=args.dialect,
                       offboard_warmup=args.offboard_warmup)
+    vehicle.autopilot.delay_ready(args.ready_delay)
     return vehicle, scen
 
 
@@ -141,6 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         thr = ("throttle" if int(ap.params["GUID_OPTIONS"]) & 8 else "a climb-rate demand (GUID_OPTIONS bit 3 clear)")
         print(f"quad-plant: ArduCopter GUIDED: SET_ATTITUDE_TARGET.thrust is {thr}; attitude targets only when "
               f"flying (NAV_TAKEOFF first from the ground); GUID_TIMEOUT {ap.setpoint_timeout:g} s", flush=True)
+    else:
+        act = ap.params["COM_OBL_RC_ACT"]
+        print(f"quad-plant: PX4 offboard loss: COM_OF_LOSS_T {ap.setpoint_timeout:g} s, then COM_OBL_RC_ACT "
+              f"{act:g} ({offboard_loss_action(act)[0]})", flush=True)
     for link in links:
         host, port = link.local_address[:2]
         print(f"quad-plant: link {link.conn} local {host}:{port}", flush=True)

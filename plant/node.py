@@ -38,6 +38,7 @@ from mavlink_msgs.attitude import quat_to_euler
 from mavlink_msgs.messages import AttitudeTarget, command_ack, heartbeat, param_id, param_value, statustext
 
 from . import geo
+from .autopilot import READY_TEXT, Quiet
 
 SYSTEM_ID = 1
 COMPONENT_ID = 1
@@ -191,7 +192,7 @@ class Node:
         v, ap, ms = self.v, self.v.autopilot, self.v.time_ms
         if mid == MSG_HEARTBEAT:
             status = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
-            return heartbeat(mavlink.MAV_TYPE_QUADROTOR, ap.dialect.autopilot, ap.base_mode, ap.custom_mode, status)
+            return heartbeat(mavlink.MAV_TYPE_QUADROTOR, ap.dialect.autopilot, ap.base_mode, ap.heartbeat_mode, status)
         if mid == MSG_SYS_STATUS:
             c = self.counters
             bad = sum(l.stats.bad_data + l.stats.truncated for l in self.links)
@@ -419,8 +420,9 @@ class Node:
             was = ap.armed
             result, why = ap.arm(p[0] == 1.0, p[1] == FORCE_DISARM_MAGIC, self.v.on_ground)
             self._ack(cmd, result, src_sys, src_comp)
-            if why:
-                self.say(mavlink.MAV_SEVERITY_WARNING, why)
+            if why:   # ArduPilot's arming checks report at CRITICAL
+                self.say(mavlink.MAV_SEVERITY_CRITICAL if why.startswith("PreArm") else mavlink.MAV_SEVERITY_WARNING,
+                         why)
             elif was != ap.armed:
                 self.say(mavlink.MAV_SEVERITY_INFO, "armed" if ap.armed else "disarmed")
         elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
@@ -447,10 +449,22 @@ class Node:
     def _done(self) -> bool:
         return self._stop or (self.duration is not None and self.v.t >= self.duration - 1e-12)
 
+    def _announce(self, msg: str) -> None:
+        """An autopilot event: on the link (PX4 says "Failsafe activated" at CRITICAL), or, for what
+        the emulated autopilot keeps to itself (:class:`Quiet`), in the plant's log only."""
+        if isinstance(msg, Quiet):
+            print(f"quad-plant t={self.v.t:.3f}: {msg} (not sent: the autopilot says nothing)", file=self.log,
+                  flush=True)
+            return
+        low = msg.lower()
+        sev = (mavlink.MAV_SEVERITY_CRITICAL if "failsafe activated" in low else
+               mavlink.MAV_SEVERITY_WARNING if "timeout" in low else mavlink.MAV_SEVERITY_INFO)
+        self.say(sev, msg)
+
     def _tick(self) -> None:
         msg = self.v.advance_tick()
         if msg:
-            self.say(mavlink.MAV_SEVERITY_WARNING if "TIMEOUT" in msg.upper() else mavlink.MAV_SEVERITY_INFO, msg)
+            self._announce(msg)
         self.publish_tick()
 
     def _apply(self, sp: AttitudeTarget) -> None:
@@ -462,7 +476,7 @@ class Node:
             return
         msg = self.v.autopilot.accept_setpoint(sp, self.v.t)
         if msg:
-            self.say(mavlink.MAV_SEVERITY_INFO, msg)
+            self._announce(msg)
 
     def stop(self, *_) -> None:
         self._stop = True
@@ -476,6 +490,9 @@ class Node:
         wall0 = time.monotonic()
         try:
             self.publish_tick()          # tick 0, t = 0
+            ap = self.v.autopilot
+            if ap.ardupilot and ap.ready:
+                self.say(mavlink.MAV_SEVERITY_INFO, READY_TEXT)    # ready at boot (no --ready-delay)
             if self.lockstep:
                 self._run_lockstep()
             else:
@@ -494,7 +511,11 @@ class Node:
         period = 1.0 / self.v.rate_hz
         wall0, sim0 = time.monotonic(), self.v.t
         while not self._done():
-            for sp in self.poll():
+            sps = self.poll()
+            if sps:
+                # Causal: physics up to now under the old command, then the new one (plant/vehicle.py).
+                self.v.catch_up(sim0 + (time.monotonic() - wall0) * self.speed)
+            for sp in sps:
                 self._apply(sp)
             target = sim0 + (time.monotonic() - wall0) * self.speed
             n = 0

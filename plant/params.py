@@ -30,10 +30,26 @@ DOC = {
     "WPNAV_SPEED_DN": "cm/s: the climb-rate demand at thrust 0",
     "WPNAV_SPEED_UP": "cm/s: the climb-rate demand at thrust 1, and the NAV_TAKEOFF climb rate",
     # PX4
-    "COM_OF_LOSS_T": "s without a setpoint before the offboard-loss hold",
+    "COM_DISARM_LAND": "s on the ground after a Land failsafe before disarming (< 0: never)",
+    "COM_OBL_RC_ACT": "offboard-loss action: 0 Position, 1 Altitude, 4 Land, 5 Hold (2, 3, 6, 7: Hold, said so)",
+    "COM_OF_LOSS_T": "s without a setpoint before the offboard-loss failsafe (COM_OBL_RC_ACT)",
     "MAV_SYS_ID": "informational (the plant is always system 1)",
+    "MPC_LAND_SPEED": "m/s: descent rate of the Land failsafe",
     "MPC_THR_HOVER": "informational (the profile's hover thrust)",
+    "MPC_Z_VEL_MAX_DN": "m/s: fastest descent of the failsafes' altitude hold",
+    "MPC_Z_VEL_MAX_UP": "m/s: fastest climb of the failsafes' altitude hold",
     "SYS_AUTOSTART": "informational (1100: PX4's SIH quadcopter X airframe)",
+}
+
+
+# Bounds a PARAM_SET must respect (PX4's documented ranges; the plant's where PX4 states none).
+RANGES = {
+    "COM_OBL_RC_ACT": (0.0, 7.0),
+    "COM_OF_LOSS_T": (0.0, 60.0),
+    "GUID_TIMEOUT": (0.0, 5.0),
+    "MPC_LAND_SPEED": (0.1, 10.0),
+    "MPC_Z_VEL_MAX_DN": (0.1, 10.0),
+    "MPC_Z_VEL_MAX_UP": (0.1, 10.0),
 }
 
 
@@ -55,9 +71,16 @@ def defaults(dialect: str, profile, setpoint_timeout: float | None) -> list[tupl
     else:
         table = [
             # PX4's default COM_OF_LOSS_T is 1.0 s; the plant keeps its historical 0.5 s unless told.
+            ("COM_DISARM_LAND", 2.0, REAL32),
+            # PX4 v1.14+ commander_params.c: 0 Position mode (the default), 1 Altitude, 2 Stabilized,
+            # 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm.
+            ("COM_OBL_RC_ACT", 0.0, INT32),
             ("COM_OF_LOSS_T", 0.5 if setpoint_timeout is None else setpoint_timeout, REAL32),
             ("MAV_SYS_ID", 1.0, INT32),
+            ("MPC_LAND_SPEED", 0.7, REAL32),
             ("MPC_THR_HOVER", hover, REAL32),                               # from the profile
+            ("MPC_Z_VEL_MAX_DN", 1.5, REAL32),
+            ("MPC_Z_VEL_MAX_UP", 3.0, REAL32),
             ("SYS_AUTOSTART", 1100.0, INT32),
         ]
     return sorted(table)
@@ -99,5 +122,8 @@ class Params:
             value = _wire_to_int(value)
         if not math.isfinite(value):
             return f"{name}: value {value!r} is not finite"
+        lo, hi = RANGES.get(name, (-math.inf, math.inf))
+        if not lo <= value <= hi:
+            return f"{name}: value {value:g} outside [{lo:g}, {hi:g}]; kept {self.values[name]:g}"
         self.values[name] = float(value)
         return None
