@@ -8,7 +8,7 @@ import pytest
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.messages import AttitudeTarget
 from mavlink_msgs.profile import load_profile
-from plant.autopilot import DIALECTS, Autopilot
+from plant.autopilot import DIALECTS, Autopilot, offboard_loss_action
 from plant.dynamics import State
 from plant.sensors import Sensors
 from plant.vehicle import Vehicle
@@ -64,15 +64,39 @@ def test_disarm_in_flight_is_refused_unless_forced():
     assert ap.arm(False, True, on_ground=False)[0] == mavlink.MAV_RESULT_ACCEPTED and not ap.armed
 
 
-def test_setpoint_timeout_holds_and_the_next_setpoint_resumes():
+def test_setpoint_timeout_runs_the_px4_failsafe_and_the_next_setpoint_resumes_offboard():
     ap = Autopilot(PAPER, airborne=True, setpoint_timeout=0.5)
     ap.accept_setpoint(rates_sp(p=0.5), 0.0)
     assert ap.update(0.5) is None and ap.following
     msg = ap.update(0.504)
-    assert msg and "timeout" in msg and not ap.following
+    assert msg and "timeout" in msg and "Position mode" in msg and not ap.following
+    assert ap.heartbeat_mode == 3 << 16 and ap.custom_mode == OFFBOARD   # shows POSCTL, intends OFFBOARD
     assert ap.update(0.6) is None                                          # said once
-    assert "resumed" in ap.accept_setpoint(rates_sp(p=0.5), 0.7)
-    assert ap.following
+    assert "failsafe cleared" in ap.accept_setpoint(rates_sp(p=0.5), 0.7)
+    assert ap.following and ap.heartbeat_mode == OFFBOARD
+
+
+def test_com_obl_rc_act_values_map_to_px4_modes_and_the_rest_to_hold():
+    assert offboard_loss_action(0)[1:3] == ("brake", 3 << 16)
+    assert offboard_loss_action(1)[1:3] == ("levelclimb", 2 << 16)
+    assert offboard_loss_action(4)[1:3] == ("land", 4 << 16 | 6 << 24)
+    assert offboard_loss_action(5)[1:] == ("brake", 4 << 16 | 3 << 24, "")
+    for n, name in ((2, "Stabilized"), (3, "Return"), (6, "Terminate"), (7, "Disarm")):
+        act = offboard_loss_action(n)
+        assert act[:3] == ("Hold mode", "brake", 4 << 16 | 3 << 24) and name in act[3] and "not emulated" in act[3]
+
+
+def test_ardupilot_before_ready_refuses_arming_and_ready_resets_the_mode_to_stabilize():
+    ap = Autopilot(PAPER, dialect="ardupilot")
+    ap.delay_ready(2.0)
+    assert ap.arm(True, False, True) == (mavlink.MAV_RESULT_FAILED, "PreArm: System not initialised")
+    assert ap.set_mode(4, 0.5)[0] == mavlink.MAV_RESULT_ACCEPTED and ap.offboard
+    assert ap.update(1.996) is None and ap.custom_mode == 4
+    assert ap.update(2.0) == "ArduPilot Ready" and ap.custom_mode == 0 and not ap.offboard
+    assert ap.arm(True, False, True)[0] == mavlink.MAV_RESULT_ACCEPTED
+    airborne = Autopilot(PAPER, dialect="ardupilot", airborne=True)
+    airborne.delay_ready(2.0)                                              # booted long ago: no effect
+    assert airborne.ready and airborne.update(2.0) is None and airborne.custom_mode == 4
 
 
 def test_hold_levels_the_vehicle_and_damps_vertical_speed():

@@ -1,7 +1,7 @@
 """quad-plant's ArduCopter-GUIDED and PX4 semantics, end to end over loopback UDP with a plain pymavlink client.
 
 ArduPilot dialect: the parameter protocol, thrust as a climb-rate demand unless GUID_OPTIONS bit 3,
-takeoff before attitude control, all-or-no body rates (GUIDED then holds position), GUID_TIMEOUT,
+takeoff before attitude control, all-or-no body rates (GUIDED then holds position), GUID_TIMEOUT (silent),
 SIM_STATE = the truth log.  PX4: COM_OF_LOSS_T and the optional OFFBOARD stream warm-up.
 Helpers (start_plant, Client) are tests/test_plant_mavlink.py's.
 """
@@ -130,8 +130,12 @@ def test_ardupilot_takeoff_first_then_thrust_is_a_climb_rate_then_guid_timeout_t
         # Stop climbing, roll a little, then stop streaming: GUID_TIMEOUT (3 s) levels and holds altitude.
         client.stream(0.5, thrust=0.5, p=0.15)
         t_last = sim_ms(client) / 1000.0
-        st = text_seen(client, "GUID_TIMEOUT", 3.0)
-        assert st is not None
+        # ArduCopter says nothing on GUID_TIMEOUT (peers.md): the plant logs it to stderr only.
+        end = time.monotonic() + 3.0
+        while "GUID_TIMEOUT" not in plant.stderr() and time.monotonic() < end:
+            client.poll(0.05)
+        assert "GUID_TIMEOUT" in plant.stderr()
+        assert not any("GUID_TIMEOUT" in m.text for m in client.msgs if m.get_type() == "STATUSTEXT")
         client.wait_for(lambda m: False, 1.0)
         t_hold = sim_ms(client) / 1000.0
         # Throttle semantics: GUID_OPTIONS 8, the same 0.7 now accelerates along the thrust curve.
@@ -241,7 +245,12 @@ def test_px4_com_of_loss_t_and_offboard_stream_warmup(tmp_path, client):
     try:
         assert client.heartbeat() is not None
         client.conn.mav.param_request_list_send(1, 1)
-        got = {pid(m): m for m in param_values(client, want=4)}
+        got = {pid(m): m for m in param_values(client, want=9)}
+        assert len(got) == 9 and {m.param_count for m in got.values()} == {9}
+        assert got["COM_OBL_RC_ACT"].param_type == apm.MAV_PARAM_TYPE_INT32     # PX4's default 0: Position mode
+        assert got["COM_OBL_RC_ACT"].param_value == 0.0 and got["COM_DISARM_LAND"].param_value == 2.0
+        assert (got["MPC_LAND_SPEED"].param_value, got["MPC_Z_VEL_MAX_UP"].param_value,
+                got["MPC_Z_VEL_MAX_DN"].param_value) == pytest.approx((0.7, 3.0, 1.5))
         assert got["COM_OF_LOSS_T"].param_value == 0.5 and got["MPC_THR_HOVER"].param_value == pytest.approx(
             0.45 * 9.81 / 36.0)
         assert got["SYS_AUTOSTART"].param_type == apm.MAV_PARAM_TYPE_INT32
@@ -253,7 +262,7 @@ def test_px4_com_of_loss_t_and_offboard_stream_warmup(tmp_path, client):
         assert client.command(176, 1 | 128, 6, pump=pump) == apm.MAV_RESULT_TEMPORARILY_REJECTED
         client.stream(0.9, thrust=0.14)
         assert client.command(176, 1 | 128, 6, pump=pump) == apm.MAV_RESULT_ACCEPTED
-        st = text_seen(client, "setpoint timeout (0.3 s)", 3.0)
+        st = text_seen(client, "Failsafe activated: setpoint timeout (0.3 s", 3.0)
         assert st is not None
     finally:
         plant.kill()
