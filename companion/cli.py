@@ -124,6 +124,28 @@ def _seconds(value: str) -> float:
     return x
 
 
+def _tolerance(value: str) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--safe-tolerance takes a number >= 0 (or inf), got {value!r}") from None
+    if not x >= 0:
+        raise argparse.ArgumentTypeError(f"--safe-tolerance takes a number >= 0 (or inf), got {value!r}")
+    return x
+
+
+FLY_EPILOG = """exit status:
+  0    the scenario was flown to its end, inside its safe set on the telemetry received
+  1    failed: no autopilot, telemetry lost, arming / mode / takeoff refused (the ACK result and
+       the vehicle's STATUSTEXT named)
+  2    bad option, scenario or profile
+  3    the flight left the scenario's safe set on its telemetry (every LOCAL_POSITION_NED sample
+       from t = 0, judged as the project's judge does: after entry, the limits replayed from the
+       scenario's events, beyond --safe-tolerance plus 6 sigma of the scenario's declared
+       telemetry noise), or the vehicle hit the ground while it should have been flying
+  130  interrupted (Ctrl-C)"""
+
+
 def cmd_fly(args) -> int:
     from mavlink_msgs.link import Link
 
@@ -134,7 +156,7 @@ def cmd_fly(args) -> int:
     p = pilot.Pilot(scn, profile, target_system=args.target_system, rate_hz=args.rate_hz,
                     duration=args.duration, connect_timeout=args.connect_timeout,
                     telemetry_timeout=args.telemetry_timeout, now=time.monotonic(), clock=args.clock,
-                    arm_timeout=args.arm_timeout)
+                    arm_timeout=args.arm_timeout, safe_tolerance=args.safe_tolerance)
     try:
         link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
     except OSError as e:
@@ -257,7 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim)
 
     f = sub.add_parser("fly", help="fly a scenario's reference with the nominal cascade over MAVLink "
-                       "(an offboard app that arms and switches mode like MAVSDK; no barriers)")
+                       "(an offboard app that arms and switches mode like MAVSDK; no barriers)",
+                       epilog=FLY_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     f.add_argument("--connect", default=DEFAULT_FLY_CONNECT,
                    help=f"pymavlink-style link (default {DEFAULT_FLY_CONNECT}, where MAVSDK listens; "
                    "a bare plant: udpout:127.0.0.1:14560)")
@@ -271,6 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_vehicle_session_args(f)
     f.add_argument("--clock", choices=("offboard", "vehicle"), default="offboard",
                    help="scenario t = 0 at OFFBOARD confirmed (default) or at the vehicle's boot (t = time_boot_ms)")
+    f.add_argument("--safe-tolerance", type=_tolerance, default=0.05, metavar="X",
+                   help="m, m/s or rad beyond a barrier's set on telemetry before the flight counts as having left "
+                   "it (exit 3), on top of 6 sigma of the scenario's telemetry noise (default 0.05; inf: barriers "
+                   "not judged, the ground still is)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
     f.set_defaults(func=cmd_fly)
 

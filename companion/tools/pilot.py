@@ -13,9 +13,17 @@ Sequence (MAVSDK's, on the wire):
    answering telemetry; then COMMAND_LONG 400 (p1 = 1) to sys/1, ``ARM_TRIES`` sends ``RETRY_S``
    wall s apart until COMMAND_ACK ACCEPTED (a HEARTBEAT already showing armed counts).
 3. After ``PRESTREAM_S`` s of vehicle time of streaming (PX4 wants > 2 Hz for ~1 s before OFFBOARD
-   engages), DO_SET_MODE (176): PX4 p1 = 1 (+128 if armed), p2 = 6 (OFFBOARD); ArduPilot p1 = 1,
-   p2 = 4 (GUIDED).  Same retries; then a HEARTBEAT received after the ACK must show the mode
-   (base_mode bit 0 and the custom mode), within ``MODE_CONFIRM_S`` wall s.
+   engages), DO_SET_MODE (176): PX4 p1 = 1 (+128 if armed), p2 = 6 (OFFBOARD).  Same retries; then a
+   HEARTBEAT received after the ACK must show the mode (base_mode bit 0 and the custom mode), within
+   ``MODE_CONFIRM_S`` wall s (and as much vehicle time).
+   ArduPilot instead (ArduCopter GUIDED, :meth:`Pilot._sequence_ardupilot`; no setpoint before it flies):
+   wait until it is ready — the STATUSTEXT "ArduPilot Ready" (chunked or prefixed text matched), or, missed
+   because fly started after the boot, a HEARTBEAT saying STANDBY/ACTIVE ``READY_GRACE_S`` after the first —
+   since "ArduPilot Ready" resets the mode to STABILIZE; GUID_OPTIONS bit 3; DO_SET_MODE p2 = 4 (GUIDED),
+   confirmed by HEARTBEAT; arm; a HEARTBEAT after arming must still show GUIDED (else DO_SET_MODE again, at
+   most ``MODE_TRIES`` times); NAV_TAKEOFF, at most ``TAKEOFF_TRIES`` sends ``TAKEOFF_RETRY_S`` wall s apart
+   (re-arming or re-setting GUIDED in between if the vehicle lost either), then the refusal is a failure
+   naming its COMMAND_ACK result and what the vehicle said (STATUSTEXT); the climb; then attitude targets.
 4. Scenario time t = 0 is the vehicle time (time_boot_ms) of the first complete telemetry tick
    received after the mode was confirmed.  From then on each command tracks the reference at t
    (r_d, ṙ_d, r̈_d and ψ_d of the scenario, exact derivatives).  Before t = 0 (pre-roll) the
@@ -25,8 +33,14 @@ Sequence (MAVSDK's, on the wire):
    them to the very command that answers the tick); re-sent ``PARAM_TRIES`` times ``RETRY_S`` wall s
    apart until a PARAM_VALUE with that id echoes back.  Nobody answering (no companion) is one warning.
 6. Done at the first tick with t ≥ duration: exit status 0 with a one-line summary.  Failures
-   (no autopilot, telemetry silent for ``telemetry_timeout`` wall s, arming or mode refused) set
+   (no autopilot, telemetry silent for ``telemetry_timeout`` wall s, arming, mode or takeoff refused) set
    :attr:`Pilot.failed` and exit status 1.
+7. The verdict: exit status ``EXIT_UNSAFE`` (3) instead when the flight left the scenario's safe set on the
+   telemetry fly received (:class:`TelemetryJudge`: the project's judge on every LOCAL_POSITION_NED sample
+   from t = 0), or the vehicle hit the ground while it should have been flying (LOCAL_POSITION_NED z ≥ 0
+   after it was airborne while the reference is in the air, a STATUSTEXT saying so, a disarm in flight).
+   A verdict is not a failure: the flight goes on to its end, and the summary says the worst excess per
+   barrier.
 
 State: LOCAL_POSITION_NED (position, velocity) and ATTITUDE (roll, pitch, yaw, rates) of the same
 time_boot_ms form one telemetry tick; the newest complete tick received wins (older ticks pending
@@ -44,11 +58,14 @@ send).  :func:`fly` is the thin loop around a :class:`~mavlink_msgs.link.Link`.
 from __future__ import annotations
 
 import math
+import re
 import sys
 import time
+from array import array
+from collections import deque
 from dataclasses import dataclass
 
-from mavlink_msgs.attitude import euler_to_rotmat
+from mavlink_msgs.attitude import euler_to_quat, euler_to_rotmat
 from mavlink_msgs.dialect import (ARDUCOPTER_MODE_GUIDED, COMP_ONBOARD_COMPUTER, PX4_MAIN_MODE_OFFBOARD,
                                   mavlink)
 from mavlink_msgs.messages import AttitudeTarget, heartbeat, nonfinite_fields, param_id
@@ -58,6 +75,7 @@ from mavlink_msgs.scenario import Scenario
 from ..law.nominal import nominal_command
 from ..law.thrust import thrust_command
 from ..law.state import Model, VehicleState
+from .metrics import BarrierFigures, barrier_figures
 
 SYSTEM_ID, COMPONENT_ID = 245, 190        # MAVSDK's ids on the wire (peers.md)
 AUTOPILOT_COMPONENT = 1
@@ -68,6 +86,16 @@ PARAM_TRIES = 3
 MODE_CONFIRM_S = 3.0                       # wall: a HEARTBEAT must show the mode within this
 PRESTREAM_S = 1.0                          # vehicle s of setpoint stream before DO_SET_MODE
 PROGRESS_S = 2.0                           # vehicle s between progress lines
+READY_GRACE_S = 5.0                        # wall s after ArduPilot's first HEARTBEAT without "ArduPilot Ready"
+                                           # before a STANDBY/ACTIVE HEARTBEAT counts as ready (SITL boots in 1–3 s)
+MODE_TRIES = 3                             # DO_SET_MODE re-sends when a HEARTBEAT shows the mode was reset
+TAKEOFF_TRIES = 5                          # NAV_TAKEOFF sends in all ...
+TAKEOFF_RETRY_S = 2.0                      # ... this many wall s apart: a refusal is final within ~10 s
+TEXTS_KEPT = 5                             # the vehicle's last STATUSTEXTs, quoted when it refuses something
+
+SAFE_TOLERANCE = 0.05                      # m, m/s or rad beyond a barrier's set on telemetry (see TelemetryJudge)
+NOISE_SIGMAS = 6.0                         # × the telemetry's declared 1-σ noise, added to the tolerance
+EXIT_UNSAFE = 3                            # exit status: the flight left the safe set (or hit the ground)
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -78,11 +106,15 @@ DISCOVER, ARMING, PRESTREAM, MODE, CONFIRM, FLYING, DONE, FAILED = (
     "discover", "arming", "prestream", "mode", "confirm", "flying", "done", "failed")
 # ArduPilot only (ArduCopter GUIDED, peers.md): thrust must be throttle, and attitude targets are
 # honoured only when flying, after a NAV_TAKEOFF; a setpoint during the takeoff would abort it.
-AP_OPTIONS, AP_MODE, AP_ARM, AP_TAKEOFF, AP_CLIMB = "guid_options", "ap_mode", "ap_arm", "takeoff", "climb"
+AP_READY, AP_OPTIONS, AP_MODE, AP_MODE_CONFIRM, AP_ARM, AP_ARMED, AP_TAKEOFF, AP_CLIMB = (
+    "ap_ready", "guid_options", "ap_mode", "ap_mode_confirm", "ap_arm", "ap_armed", "takeoff", "climb")
 GUID_THROTTLE_BIT = 8                      # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET.thrust is throttle
 AIRBORNE_Z = -0.3                          # m (NED): below this the vehicle is taken as flying
 TAKEOFF_REACHED = 0.9                      # share of the takeoff altitude that counts as reached
 UNPAIRED_MAX_AGE_MS = 100                  # a LOCAL_POSITION_NED older than this pairs with no ATTITUDE
+READY_STATES = (mavlink.MAV_STATE_STANDBY, mavlink.MAV_STATE_ACTIVE)
+# What ArduPilot (crash check: "Crash: Disarming"), its SITL and PX4 ("free fall") say when a vehicle came down.
+CRASH_TEXT = re.compile(r"crash|hit ground|free ?fall", re.IGNORECASE)
 
 
 def enum_name(enum: str, value: int) -> str:
@@ -92,6 +124,87 @@ def enum_name(enum: str, value: int) -> str:
 
 def result_name(result: int) -> str:
     return enum_name("MAV_RESULT", result).removeprefix("MAV_RESULT_")
+
+
+def copter_mode_name(custom_mode: int) -> str:
+    return enum_name("COPTER_MODE", custom_mode).removeprefix("COPTER_MODE_")
+
+
+def says_ardupilot_ready(text: str) -> bool:
+    """"ArduPilot Ready", whatever the case, spacing, punctuation or prefix ("APM: ArduPilot Ready")."""
+    return "ardupilotready" in re.sub(r"[^a-z]", "", text.lower())
+
+
+# The telemetry noise that widens each barrier's tolerance (profile [noise] channels of its states), and its unit.
+_KIND_NOISE = {"altitude_position": ("position",), "altitude_velocity": ("velocity",),
+               "altitude_combined": ("position", "velocity"), "lateral_position": ("position",),
+               "lateral_velocity": ("velocity",), "tilt": ("attitude",)}
+_KIND_UNIT = {"altitude_position": "m", "altitude_velocity": "m/s", "altitude_combined": "m|m/s",
+              "lateral_position": "m", "lateral_velocity": "m/s", "tilt": "rad"}
+_COLUMNS = ("t", "x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz")   # metrics.TRUTH_HEADER's names
+
+
+class TelemetryJudge:
+    """Did the flight stay inside the scenario's safe set, on the telemetry fly received?
+
+    The project's judge (:func:`~companion.tools.metrics.barrier_figures`: the signed Euclidean distance to each
+    enabled barrier's set after the state entered it, the limits replayed from the scenario's events with
+    ``BarrierSet.set_param``) on every LOCAL_POSITION_NED sample from scenario t = 0 to the end, the newest ATTITUDE
+    giving the tilt.  Telemetry is not the truth: a barrier counts as left when its excess is beyond ``tolerance``
+    plus ``NOISE_SIGMAS`` × the 1-σ noise the scenario declares for those channels (profile ``[noise]`` × the
+    scenario's ``noise``; largest over the barrier's states, which bounds the noise along any direction).  Why:
+    through the companion, the paper profile's noisy telemetry (σ 2 cm, 5 cm/s) of a vehicle held inside its sets
+    read up to 0.074 m and 0.19 m/s outside them (≈ 3.8 σ; unified and lateral-velocity, 7,500 samples each)."""
+
+    def __init__(self, scn: Scenario, profile: Profile, tolerance: float = SAFE_TOLERANCE):
+        self.scn, self.profile = scn, profile
+        self.kinds = [b.kind for b in scn.barriers if b.enabled]
+        sigma = profile.noise.scaled(scn.noise)
+        self.tolerance = {k: tolerance + NOISE_SIGMAS * max(getattr(sigma, c) for c in _KIND_NOISE[k])
+                          for k in self.kinds}
+        self.cols = {c: array("d") for c in _COLUMNS}
+        self._figures: list[BarrierFigures] | None = None
+
+    def add(self, t: float, lpn, att) -> None:
+        """One LOCAL_POSITION_NED sample at scenario time t with the newest ATTITUDE (a repeated stamp: once)."""
+        if not self.kinds or (self.cols["t"] and t <= self.cols["t"][-1]):
+            return
+        row = (t, lpn.x, lpn.y, lpn.z, lpn.vx, lpn.vy, lpn.vz, *euler_to_quat(att.roll, att.pitch, att.yaw))
+        for c, v in zip(_COLUMNS, row):
+            self.cols[c].append(v)
+        self._figures = None
+
+    @property
+    def samples(self) -> int:
+        return len(self.cols["t"])
+
+    def figures(self) -> list[BarrierFigures]:
+        if self._figures is None:
+            self._figures = barrier_figures(self.scn, self.profile, self.cols) if self.samples else []
+        return self._figures
+
+    def left(self) -> list[BarrierFigures]:
+        """The barriers whose set the telemetry left by more than their tolerance."""
+        return [f for f in self.figures() if f.excess > self.tolerance[f.kind]]
+
+    def describe(self, f: BarrierFigures) -> str:
+        return (f"{f.kind} by {f.excess:.3f} {_KIND_UNIT[f.kind]} (tolerance {self.tolerance[f.kind]:.3f}) "
+                f"at t={f.worst_t:.2f} s")
+
+    def summary(self) -> str:
+        """The worst excess per barrier: '<kind> ±x.xxx unit (tol y.yyy)', 'LEFT' where beyond the tolerance."""
+        if not self.kinds:
+            return "no barriers"
+        figs = self.figures()
+        if not figs:
+            return "no telemetry judged"
+        return ", ".join(self._one(f) for f in figs)
+
+    def _one(self, f: BarrierFigures) -> str:
+        if not f.rows_after_entry:
+            return f"{f.kind} never entered"          # started outside and stayed there: nothing after entry
+        left = " LEFT" if f.excess > self.tolerance[f.kind] else ""
+        return f"{f.kind} {f.excess:+.3f} {_KIND_UNIT[f.kind]} (tol {self.tolerance[f.kind]:.3f}){left}"
 
 
 @dataclass
@@ -120,7 +233,8 @@ class Pilot:
     def __init__(self, scenario: Scenario, profile: Profile, *, target_system: int = 1,
                  rate_hz: float | None = None, duration: float | None = None,
                  connect_timeout: float = 10.0, telemetry_timeout: float = 3.0, now: float = 0.0,
-                 clock: str = "offboard", arm_timeout: float = 0.0):
+                 clock: str = "offboard", arm_timeout: float = 0.0, safe_tolerance: float = SAFE_TOLERANCE,
+                 ready_grace: float = READY_GRACE_S):
         self.scn = scenario
         self.profile = profile
         self.model = Model.from_profile(profile)
@@ -139,6 +253,13 @@ class Pilot:
         self.base_mode = 0
         self.custom_mode = 0
         self.heartbeats = 0
+        self.system_status: int | None = None
+        self._found_at = now
+        self.ardupilot_ready = False      # the STATUSTEXT "ArduPilot Ready" was received
+        self.ready_grace = ready_grace
+        self.vehicle_texts: deque[str] = deque(maxlen=TEXTS_KEPT)
+        self._chunks: dict[int, str] = {}  # STATUSTEXT id → the chunks so far (MAVLink 2 long texts)
+        self._prev_text = ""
         self._att = None                  # newest (time_boot_ms, ATTITUDE)
         self._lpn = None                  # newest (time_boot_ms, LOCAL_POSITION_NED)
         self._pending: tuple[int, bool] | None = None   # newest complete tick: (ms, after mode confirmed)
@@ -157,8 +278,11 @@ class Pilot:
         self.mode_result: int | None = None
         self._confirm_after = 0           # heartbeats counted when the mode ACK came
         self._confirm_deadline = 0.0
-        self._confirm_deadline_ms = 0.0
+        self._confirm_deadline_ms: float | None = None
         self._confirmed = False
+        self._mode_resets = 0             # ArduPilot: DO_SET_MODE re-sent because a HEARTBEAT showed another mode
+        self._takeoff_cmd: _Command | None = None
+        self._takeoff_first = 0.0
         # Scenario t = 0: the first tick after OFFBOARD was confirmed ("offboard", MAVSDK-like), or
         # the vehicle's boot ("vehicle": t = time_boot_ms, so a plant started airborne by the same
         # scenario flies the experiment from its initial state, as the paper's figures do).
@@ -177,6 +301,11 @@ class Pilot:
         self._next_progress = 0.0
         self.max_error = 0.0              # |r − r_d| on telemetry, t ≥ 0
         self.last_error = math.nan
+        # The verdict: the safe set on telemetry, and whether the vehicle came down while it should fly.
+        self.judge = TelemetryJudge(scenario, profile, safe_tolerance)
+        self.crashes: list[str] = []     # one line per kind of evidence (ground, STATUSTEXT, disarm)
+        self._crash_kinds: set[str] = set()
+        self._airborne = False            # seen above AIRBORNE_Z while armed
 
     # -- status ------------------------------------------------------------------------------
     @property
@@ -184,7 +313,14 @@ class Pilot:
         return self.phase in (DONE, FAILED)
 
     @property
+    def unsafe(self) -> list[str]:
+        """Why the flight counts as having left the safe set (empty: it did not)."""
+        return self.crashes + [f"left the safe set on telemetry: {self.judge.describe(f)}" for f in self.judge.left()]
+
+    @property
     def exit_code(self) -> int:
+        if self.unsafe:
+            return EXIT_UNSAFE            # whether or not the flight also failed: the safety verdict first
         return 0 if self.phase == DONE else 1
 
     @property
@@ -221,6 +357,17 @@ class Pilot:
             self.phase = FAILED
             self.failed = why
 
+    def _said(self) -> str:
+        """The vehicle's last STATUSTEXTs, for a refusal's message."""
+        return "; the vehicle said: " + " | ".join(self.vehicle_texts) if self.vehicle_texts else \
+            "; the vehicle said nothing (STATUSTEXT)"
+
+    def _crash(self, kind: str, text: str) -> None:
+        if kind not in self._crash_kinds:
+            self._crash_kinds.add(kind)
+            self.crashes.append(text)
+            self._note("warn", text)
+
     def summary(self) -> str:
         params = f", params echoed {sum(p.echoed for p in self.params)}/{len(self.params)}" if self.params else ""
         arm = result_name(self.arm_result) if self.arm_result is not None else "-"
@@ -230,7 +377,9 @@ class Pilot:
         return (f"fly: {self.scn.name} {status}: t={self.t:.2f}/{self.duration:g} s (t=0 at vehicle {t0}), "
                 f"ticks answered {self.ticks_answered}, commands sent {self.commands_sent} "
                 f"(re-sent {self.resent}), COMMAND_ACKs {self.acks} (arm {arm}, mode {mode}){params}, "
-                f"max |r-r_d| {self.max_error:.3f} m, last {self.last_error:.3f} m")
+                f"max |r-r_d| {self.max_error:.3f} m, last {self.last_error:.3f} m; "
+                f"safe set on telemetry ({self.judge.samples} samples): {self.judge.summary()}"
+                + "".join(f"; {c}" for c in self.crashes))
 
     # -- input -------------------------------------------------------------------------------
     def handle(self, msg, now: float) -> None:
@@ -248,6 +397,8 @@ class Pilot:
                 self._ack(msg)
             elif t == "PARAM_VALUE" and param_id(msg) == "GUID_OPTIONS":
                 self.guid_options = int(msg.param_value)
+            elif t == "STATUSTEXT":
+                self._statustext(msg)
         elif t == "PARAM_VALUE" and src == (self.target_system, COMP_ONBOARD_COMPUTER):
             pid = param_id(msg)
             for p in self.params:
@@ -258,12 +409,16 @@ class Pilot:
 
     def _heartbeat(self, msg, now: float) -> None:
         self.heartbeats += 1
+        if self._airborne and self.base_mode & ARMED_FLAG and not msg.base_mode & ARMED_FLAG:
+            self._crash("disarm", "the vehicle disarmed in flight (HEARTBEAT)")
         self.autopilot = msg.autopilot
         self.base_mode = msg.base_mode
         self.custom_mode = msg.custom_mode
+        self.system_status = msg.system_status
         if self.phase == DISCOVER:
             self.phase = ARMING
             self._last_tick_wall = now
+            self._found_at = now
             self._note("info", f"found {enum_name('MAV_AUTOPILOT', msg.autopilot).removeprefix('MAV_AUTOPILOT_')} "
                        f"autopilot, system {self.target_system} component 1 "
                        f"({'armed' if self.base_mode & ARMED_FLAG else 'disarmed'}, custom_mode {msg.custom_mode})")
@@ -271,6 +426,26 @@ class Pilot:
             self._confirmed = True
             self.phase = FLYING
             self._note("info", f"{self.mode_name} confirmed by HEARTBEAT (custom_mode {self.custom_mode})")
+
+    def _statustext(self, msg) -> None:
+        text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else msg.text
+        text = text.rstrip("\x00")
+        chunk_id = getattr(msg, "id", 0)
+        if chunk_id:                 # MAVLink 2: 50-character chunks with one id; a shorter one ends the text
+            text = self._chunks.pop(chunk_id, "") + text
+            if len(msg.text) >= 50:
+                self._chunks[chunk_id] = text
+                while len(self._chunks) > 8:          # never finished: forget the oldest
+                    self._chunks.pop(next(iter(self._chunks)))
+                return
+        self.vehicle_texts.append(text)
+        self._note("info", f"vehicle: {text}")
+        # The previous text too: a sender without chunk ids may split "ArduPilot Ready" across two messages.
+        if not self.ardupilot_ready and says_ardupilot_ready(self._prev_text[-20:] + text):
+            self.ardupilot_ready = True
+        self._prev_text = text
+        if self._airborne and CRASH_TEXT.search(text):
+            self._crash("text", f"the vehicle came down: it said {text!r}")
 
     def _telemetry(self, kind: str, msg) -> None:
         if nonfinite_fields(msg):
@@ -282,6 +457,8 @@ class Pilot:
         if old is not None and ms < old[0]:
             return                   # out of order: keep the newer
         setattr(self, slot, (ms, msg))
+        if kind == "LOCAL_POSITION_NED":
+            self._judge(ms, msg)
         if kind == "ATTITUDE" and self._lpn is not None and self._lpn[0] != ms:
             # Streams at their own rates and stamps (ArduPilot, PX4): after a few unpaired ATTITUDEs,
             # each ATTITUDE with a recent LOCAL_POSITION_NED makes a tick, stamped as the ATTITUDE.
@@ -296,6 +473,20 @@ class Pilot:
             # once, on its LOCAL_POSITION_NED, which closes a tick's telemetry).
             if self._last_ms is None or ms > self._last_ms or (ms == self._last_ms and kind == "LOCAL_POSITION_NED"):
                 self._pending = (ms, self._confirmed)
+
+    def _judge(self, ms: int, lpn) -> None:
+        """Every LOCAL_POSITION_NED sample: the ground check, and the safe set from t = 0 to the end."""
+        t = (ms - self.t0_ms) / 1000.0 if self.t0_ms is not None else None
+        if self.armed and lpn.z < AIRBORNE_Z:
+            self._airborne = True
+        elif self._airborne and lpn.z >= 0.0:
+            z_d = self.scn.reference.position(max(t, 0.0) if t is not None else 0.0)[2]
+            if z_d < AIRBORNE_Z:     # the reference is in the air: it should be flying
+                when = f"t={t:.2f} s" if t is not None else f"vehicle time {ms / 1000:.2f} s"
+                self._crash("ground", f"the vehicle hit the ground: LOCAL_POSITION_NED z {lpn.z:+.2f} m at {when}, "
+                            f"the reference at {-z_d:.1f} m")
+        if t is not None and 0.0 <= t <= self.duration and self._att is not None:
+            self.judge.add(t, lpn, self._att[1])
 
     def _ack(self, msg) -> None:
         if getattr(msg, "target_system", 0) not in (0, SYSTEM_ID) or \
@@ -402,17 +593,31 @@ class Pilot:
             self._cmd = None
             if res == ACCEPTED:
                 self.phase = CONFIRM
-                self._confirm_after = self.heartbeats
-                self._confirm_deadline = now + MODE_CONFIRM_S
-                # ... and as much vehicle time: a lockstep plant on a busy machine runs slower than
-                # the wall clock, and its HEARTBEATs come per vehicle second.
-                self._confirm_deadline_ms = (self._last_ms or 0) + MODE_CONFIRM_S * 1000
+                self._start_confirm(now)
             else:
                 self._fail(f"{self.mode_name} refused: DO_SET_MODE COMMAND_ACK {result_name(res)}" if res >= 0
                            else f"{self.mode_name}: no COMMAND_ACK for DO_SET_MODE after {ARM_TRIES} tries")
-        elif self.phase == CONFIRM and now >= self._confirm_deadline and (self._last_ms or 0) >= self._confirm_deadline_ms:
+        elif self.phase == CONFIRM and self._confirm_expired(now):
             self._fail(f"DO_SET_MODE was ACCEPTED but no HEARTBEAT within {MODE_CONFIRM_S:g} s showed "
                        f"{self.mode_name} (last base_mode {self.base_mode}, custom_mode {self.custom_mode})")
+
+    def _start_confirm(self, now: float) -> None:
+        """From now on a HEARTBEAT must show what was asked, within MODE_CONFIRM_S wall s ..."""
+        self._confirm_after = self.heartbeats
+        self._confirm_deadline = now + MODE_CONFIRM_S
+        # ... and as much vehicle time: a lockstep plant on a busy machine runs slower than the wall
+        # clock, and its HEARTBEATs come per vehicle second.  (No telemetry yet: the wall clock alone.)
+        ms = self._newest_ms()
+        self._confirm_deadline_ms = None if ms is None else ms + MODE_CONFIRM_S * 1000
+
+    def _confirm_expired(self, now: float) -> bool:
+        ms = self._newest_ms()
+        return now >= self._confirm_deadline and (self._confirm_deadline_ms is None or ms >= self._confirm_deadline_ms)
+
+    def _newest_ms(self) -> int | None:
+        """The vehicle's newest time_boot_ms, from either telemetry stream (None before any)."""
+        stamps = [x[0] for x in (self._att, self._lpn) if x is not None]
+        return max(stamps) if stamps else None
 
     def _params(self, now: float, out: list) -> None:
         for p in self.params:
@@ -440,8 +645,14 @@ class Pilot:
                             (att.rollspeed, att.pitchspeed, att.yawspeed))
 
     def _sequence_ardupilot(self, now: float, out: list) -> None:
-        """GUID_OPTIONS bit 3 (checked, set if missing) → GUIDED → arm → NAV_TAKEOFF → climb → fly."""
+        """Ready → GUID_OPTIONS bit 3 (checked, set if missing) → GUIDED, confirmed → arm → still GUIDED →
+        NAV_TAKEOFF (bounded) → climb → fly.  Measured beside ArduCopter V4.8.0-dev SITL: "ArduPilot Ready"
+        resets the mode to STABILIZE, so a GUIDED switch made before it is lost (peers.md)."""
         if self.phase == ARMING:                     # entered from DISCOVER
+            self.phase = AP_READY
+        if self.phase == AP_READY:
+            if not self._ardupilot_ready(now):
+                return
             self.phase = AP_OPTIONS
             self._guid_next, self._guid_tries = 0.0, 0
         if self.phase == AP_OPTIONS:
@@ -468,10 +679,23 @@ class Pilot:
                 return
             self.mode_result, self._cmd = (res if res >= 0 else None), None
             if res != ACCEPTED:
-                self._fail(f"GUIDED refused: DO_SET_MODE COMMAND_ACK {result_name(res)}" if res >= 0
-                           else f"GUIDED: no COMMAND_ACK for DO_SET_MODE after {ARM_TRIES} tries")
+                self._fail((f"GUIDED refused: DO_SET_MODE COMMAND_ACK {result_name(res)}" if res >= 0
+                            else f"GUIDED: no COMMAND_ACK for DO_SET_MODE after {ARM_TRIES} tries") + self._said())
                 return
-            self.phase = AP_ARM
+            self._start_confirm(now)
+            self.phase = AP_MODE_CONFIRM
+        if self.phase == AP_MODE_CONFIRM:
+            if self.heartbeats <= self._confirm_after or not self.mode_shown:
+                if self._confirm_expired(now):
+                    self._fail(f"DO_SET_MODE GUIDED was ACCEPTED but no HEARTBEAT within {MODE_CONFIRM_S:g} s showed "
+                               f"it (last custom_mode {self.custom_mode}: {copter_mode_name(self.custom_mode)})"
+                               + self._said())
+                return
+            self._note("info", f"GUIDED confirmed by HEARTBEAT (custom_mode {self.custom_mode})")
+            if not self.base_mode & ARMED_FLAG:
+                self.phase = AP_ARM
+            elif self._to_takeoff():                 # re-set after arming: armed already
+                return
         if self.phase == AP_ARM:
             if self._cmd is None:
                 self._command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
@@ -487,40 +711,105 @@ class Pilot:
                     self._cmd.next_at = now + 1.0
                     self._cmd.tries = 1
                     return
-                self._fail(f"arming refused: COMMAND_ACK {result_name(res)}" if res >= 0 else
-                           f"arming: no COMMAND_ACK after {ARM_TRIES} tries")
+                self._fail((f"arming refused: COMMAND_ACK {result_name(res)}" if res >= 0 else
+                            f"arming: no COMMAND_ACK after {ARM_TRIES} tries") + self._said())
                 return
-            self._note("info", "armed in GUIDED")
-            z = self._lpn[1].z if self._lpn is not None else 0.0
-            self._takeoff_alt = max(1.0, -self.scn.reference.position(0.0)[2])
-            if z < AIRBORNE_Z:
-                self._note("info", f"already flying at {-z:.1f} m: no takeoff")
-                self._fly_now()
+            self._start_confirm(now)
+            self.phase = AP_ARMED
+        if self.phase == AP_ARMED:
+            # A HEARTBEAT after arming must still show GUIDED: a reset (a late "ArduPilot Ready", a mode
+            # switch by someone else) would leave it armed in STABILIZE, where NAV_TAKEOFF is refused.
+            if self.heartbeats <= self._confirm_after:
+                if self._confirm_expired(now):
+                    self._fail(f"armed, but no HEARTBEAT came within {MODE_CONFIRM_S:g} s to show the mode")
                 return
-            self.phase = AP_TAKEOFF
+            if not self.mode_shown:
+                self._mode_reset("after arming", now, out)
+                return
+            self._note("info", "armed in GUIDED (HEARTBEAT)")
+            if self._to_takeoff():
+                return
         if self.phase == AP_TAKEOFF:
-            if self._cmd is None:
-                self._command("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self._takeoff_alt)
-            res = self._run_command(now, out)
-            if res is None:
-                return
-            self._cmd = None
-            if res != ACCEPTED:
-                if now < self._start + self.arm_timeout:
-                    # ArduCopter refuses a takeoff it cannot start yet (e.g. disarmed again by its
-                    # idle timeout): within the arm timeout, arm and try again.
-                    self._note("info", f"NAV_TAKEOFF refused ({result_name(res) if res >= 0 else 'no ACK'}): again")
-                    self.phase = AP_ARM
-                    return
-                self._fail(f"NAV_TAKEOFF refused: COMMAND_ACK {result_name(res)}" if res >= 0 else
-                           f"NAV_TAKEOFF: no COMMAND_ACK after {ARM_TRIES} tries")
-                return
-            self._note("info", f"taking off to {self._takeoff_alt:.1f} m")
-            self.phase = AP_CLIMB
+            self._takeoff(now, out)
         if self.phase == AP_CLIMB and self._lpn is not None and \
                 -self._lpn[1].z >= TAKEOFF_REACHED * self._takeoff_alt:
             self._note("info", f"takeoff reached {-self._lpn[1].z:.1f} m")
             self._fly_now()
+
+    def _ardupilot_ready(self, now: float) -> bool:
+        """"ArduPilot Ready" received, or missed: a STANDBY/ACTIVE HEARTBEAT ``ready_grace`` s after the first."""
+        if self.ardupilot_ready:
+            self._note("info", "ready ('ArduPilot Ready')")
+            return True
+        waited = now - self._found_at
+        state = enum_name("MAV_STATE", self.system_status).removeprefix("MAV_STATE_")
+        if waited >= self.ready_grace and self.system_status in READY_STATES:
+            self._note("info", f"no 'ArduPilot Ready' within {self.ready_grace:g} s of the first HEARTBEAT, which says "
+                       f"{state}: taken as ready (booted before fly started?); the mode is confirmed again after arming")
+            return True
+        if waited >= self.ready_grace + self.connect_timeout:
+            self._fail(f"ArduPilot not ready after {waited:.0f} s: no 'ArduPilot Ready' STATUSTEXT, HEARTBEAT "
+                       f"system_status {state}" + self._said())
+        return False
+
+    def _mode_reset(self, when: str, now: float, out: list) -> None:
+        """A HEARTBEAT shows another mode than GUIDED: DO_SET_MODE again, at most MODE_TRIES times."""
+        name = copter_mode_name(self.custom_mode)
+        if self._mode_resets >= MODE_TRIES:
+            self._fail(f"the mode is {name} {when}, not GUIDED, after {MODE_TRIES} DO_SET_MODE GUIDED re-sends"
+                       + self._said())
+            return
+        self._mode_resets += 1
+        self._note("warn", f"HEARTBEAT {when} shows {name}, not GUIDED: DO_SET_MODE GUIDED again "
+                   f"({self._mode_resets}/{MODE_TRIES})")
+        self._cmd = None
+        self.phase = AP_MODE
+        self._sequence_ardupilot(now, out)
+
+    def _to_takeoff(self) -> bool:
+        """Armed in GUIDED: take off, or fly at once when already airborne (True: flying now)."""
+        z = self._lpn[1].z if self._lpn is not None else 0.0
+        self._takeoff_alt = max(1.0, -self.scn.reference.position(0.0)[2])
+        if z < AIRBORNE_Z:
+            self._note("info", f"already flying at {-z:.1f} m: no takeoff")
+            self._fly_now()
+            return True
+        self.phase = AP_TAKEOFF
+        return False
+
+    def _takeoff(self, now: float, out: list) -> None:
+        """NAV_TAKEOFF: at most TAKEOFF_TRIES sends, TAKEOFF_RETRY_S apart, whatever the answer (ArduCopter
+        answers FAILED at once to a takeoff it cannot start; an unbounded retry sent 8,792 in one SITL run)."""
+        if self._takeoff_cmd is None:
+            self._takeoff_cmd = _Command("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF, (0.0,) * 6 + (self._takeoff_alt,))
+            self._takeoff_first = now
+        c = self._cmd = self._takeoff_cmd
+        if c.result == ACCEPTED:
+            self._cmd = None
+            self._note("info", f"taking off to {self._takeoff_alt:.1f} m")
+            self.phase = AP_CLIMB
+            return
+        if c.tries:
+            if c.tries >= TAKEOFF_TRIES and (c.result is not None or now >= c.next_at):
+                last = f"last COMMAND_ACK {result_name(c.result)}" if c.result is not None else "no COMMAND_ACK"
+                self._fail(f"NAV_TAKEOFF refused: {c.tries} sends over {now - self._takeoff_first:.1f} s, {last}"
+                           + self._said())
+                return
+            if now < c.next_at:
+                return                               # its ACK, or the time for the next send, is still to come
+            # What a takeoff needs, again if the vehicle lost it (each bounded by its own tries).
+            if not self.base_mode & ARMED_FLAG:
+                self._cmd = None
+                self.phase = AP_ARM                  # e.g. disarmed by its idle timeout
+                return
+            if not self.mode_shown:
+                self._mode_reset("before NAV_TAKEOFF", now, out)
+                return
+            self._note("info", f"NAV_TAKEOFF {result_name(c.result) if c.result is not None else 'not answered'}: "
+                       f"again ({c.tries + 1}/{TAKEOFF_TRIES})")
+        c.result = None
+        self._send_command(now, out)
+        c.next_at = now + TAKEOFF_RETRY_S
 
     def _fly_now(self) -> None:
         self._confirmed = True
@@ -614,5 +903,7 @@ def fly(pilot: Pilot, link, *, out=sys.stdout, err=sys.stderr, quiet: bool = Fal
         return 130
     if pilot.failed:
         print(f"fly: error: {pilot.failed}", file=err, flush=True)
+    for why in pilot.unsafe:
+        print(f"fly: UNSAFE: {why}", file=err, flush=True)
     print(pilot.summary(), file=out, flush=True)
     return pilot.exit_code
