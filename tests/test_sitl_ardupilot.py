@@ -9,6 +9,10 @@ The stack: ``arducopter --model quad --speedup 5 --serial0 udpclient:…`` → `
 GUIDED, arm — retried until the EKF lets it —, NAV_TAKEOFF, then attitude targets).  The reference
 sweeps ±6 m north through a ±3 m lateral position barrier.  The truth is SITL's SIM_STATE (its
 simulator state, not the EKF), converted to NED around the vehicle's start on the ground.
+
+The whole flight is judged, by the project's judge (``metrics.barrier_figures``: every SIM_STATE sample, the
+distance outside each of the scenario's barriers after entry), and it must not come down: no crash STATUSTEXT,
+no "Hit ground" from the simulator after the takeoff, and the truth never back at the ground once airborne.
 """
 import math
 import os
@@ -22,6 +26,12 @@ import pytest
 from procs import ProcGroup, free_udp_port
 from pymavlink import mavutil
 
+from companion.tools.metrics import barrier_figures
+from companion.tools.pilot import CRASH_TEXT
+from mavlink_msgs.attitude import quat_normalize
+from mavlink_msgs.profile import load_profile
+from mavlink_msgs.scenario import load_scenario
+
 SITL = os.environ.get("ARDUPILOT_SITL")
 pytestmark = [pytest.mark.sitl,
               pytest.mark.skipif(not SITL, reason="ARDUPILOT_SITL is not set: point it at an arducopter SITL "
@@ -33,6 +43,8 @@ LIMIT = 3.0            # m, lateral position barrier (x and y)
 # the estimate to the centimetre and on the truth to the EKF's error plus that mismatch.  Measured
 # (ArduCopter V4.8.0-dev, speedup 5): 2.8–5 cm over the limit on SIM_STATE while the EKF said 2 cm.
 TOL = 0.15             # m
+TILT_TOL = 0.05        # rad over the tilt barrier on SIM_STATE's attitude (not measured yet: the EKF attitude the
+                       # companion holds it on is within ~0.01 rad of the simulator's in a SITL hover)
 # Real time ×2: at ×5 a loaded 2-core machine starved the Python processes (the pilot fell 0.1 s wall
 # behind = 0.5 s of vehicle time, the companion's commander timeout) in 2 of 5 runs.
 SPEEDUP = "5"
@@ -112,12 +124,18 @@ def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_tru
     fly = procs.start("fly", [sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}",
                               "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "90",
                               "--connect-timeout", "120", "--telemetry-timeout", "10"], merged=False)
-    origin, truth, asked, texts = None, [], 0.0, []
+    origin, asked, texts, start = None, 0.0, [], time.monotonic()
+    truth = {k: [] for k in ("t", "x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz")}
+    hit_ground_before_takeoff, next_look = None, 0.0
     deadline = time.monotonic() + 300
     while fly.alive() and time.monotonic() < deadline:
         if time.monotonic() > asked:                 # SIM_STATE at 50 Hz, asked through the companion
             asked = time.monotonic() + 5.0
             gcs.mav.command_long_send(1, 1, 511, 0, 108, 20000, 0, 0, 0, 0, 0)
+        if hit_ground_before_takeoff is None and time.monotonic() > next_look:
+            next_look = time.monotonic() + 1.0       # SITL prints "Hit ground" on a landing: count those before it
+            if "taking off" in fly.stderr():
+                hit_ground_before_takeoff = procs["sitl"].stdout().count("Hit ground")
         m = gcs.recv_match(blocking=True, timeout=0.5)
         if m is None:
             continue
@@ -127,17 +145,30 @@ def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_tru
             lat, lon = getattr(m, "lat_int", 0) or int(m.lat), getattr(m, "lon_int", 0) or int(m.lon)
             if origin is None:
                 origin = (lat, lon, m.alt)
-            truth.append(ned(lat, lon, m.alt, origin))
+            # No stamp in SIM_STATE: wall time × speed-up stands for vehicle time (no events to replay).
+            row = ((time.monotonic() - start) * float(SPEEDUP), *ned(lat, lon, m.alt, origin), m.vn, m.ve, m.vd,
+                   *quat_normalize((m.q1, m.q2, m.q3, m.q4)))
+            for k, v in zip(truth, row):
+                truth[k].append(v)
     assert fly.proc.poll() is not None, f"fly did not finish; its log:\n{fly.stderr()[-2000:]}"
     assert fly.proc.returncode == 0, f"fly failed:\n{fly.stderr()[-2000:]}\nSITL said: {texts[-15:]}"
-    flying = [p for p in truth if p[2] < -3.0]
-    assert len(flying) > 500, f"only {len(flying)} SIM_STATE samples airborne; STATUSTEXT: {texts[-10:]}"
-    xmax = max(abs(p[0]) for p in flying)
-    ymax = max(abs(p[1]) for p in flying)
-    print(f"\nSITL truth while airborne: max |x| {xmax:.3f} m, max |y| {ymax:.3f} m (limit {LIMIT} m), "
-          f"{len(flying)} SIM_STATE samples")
+    # The whole flight on the simulator's truth: airborne, never back on the ground, no crash said.
+    z = truth["z"]
+    airborne = next((i for i, zi in enumerate(z) if zi < -1.0), None)
+    assert airborne is not None and sum(zi < -3.0 for zi in z) > 500, \
+        f"only {sum(zi < -3.0 for zi in z)} SIM_STATE samples above 3 m; STATUSTEXT: {texts[-10:]}"
+    assert max(z[airborne:]) < -0.5, f"back at the ground after takeoff (z {max(z[airborne:]):+.2f} m)"
+    assert not [t for t in texts if CRASH_TEXT.search(t)], texts
+    assert hit_ground_before_takeoff is not None, "fly never said it was taking off"
+    assert procs["sitl"].stdout().count("Hit ground") == hit_ground_before_takeoff, "SITL: Hit ground in flight"
+    xmax = max(abs(x) for x in truth["x"])
+    figs = {f.kind: f for f in barrier_figures(load_scenario(str(tmp / "scenario.toml")),
+                                               load_profile("arducopter-sitl"), truth)}
+    print(f"\nSITL truth, the whole flight ({len(z)} SIM_STATE samples): max |x| {xmax:.3f} m (limit {LIMIT} m); "
+          + ", ".join(f"{k} excess {f.excess:+.3f} after entry" for k, f in figs.items()))
     assert xmax > LIMIT - 0.5, "the reference should have pushed the vehicle to the limit"
-    assert xmax <= LIMIT + TOL and ymax <= LIMIT + TOL
+    assert figs["lateral_position"].started_inside and figs["lateral_position"].excess <= TOL
+    assert figs["tilt"].excess <= TILT_TOL
     # `safety-companion report` on this flight's tlog (no truth CSV): it finds SITL's SIM_STATE.
     import json
     import re
