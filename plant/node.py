@@ -511,11 +511,7 @@ class Node:
         period = 1.0 / self.v.rate_hz
         wall0, sim0 = time.monotonic(), self.v.t
         while not self._done():
-            sps = self.poll()
-            if sps:
-                # Causal: physics up to now under the old command, then the new one (plant/vehicle.py).
-                self.v.catch_up(sim0 + (time.monotonic() - wall0) * self.speed)
-            for sp in sps:
+            for sp in self.poll():
                 self._apply(sp)
             target = sim0 + (time.monotonic() - wall0) * self.speed
             n = 0

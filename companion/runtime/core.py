@@ -50,6 +50,7 @@ STATUSTEXT_MIN_GAP = 1.0     # s between repeats of one kind of complaint
 HOLD_LATCH_SPEED = 0.3       # m/s: below it the braking hold latches its hold point
 ARDUPILOT_STREAM_HZ = 100.0  # ATTITUDE and LOCAL_POSITION_NED rate asked of an ArduPilot vehicle
 SIM_STATE_HZ = 50.0          # a SITL's SIM_STATE (the simulator's truth) for the tlog
+REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
 
 
 @dataclass
@@ -75,6 +76,7 @@ class CoreCounters:
     params_refused: int = 0
     infeasible: int = 0
     intervened: int = 0
+    time_resets: int = 0         # the vehicle's clock went back (a reboot): estimator restarted
 
 
 @dataclass
@@ -95,7 +97,9 @@ class CompanionCore:
         self.cfg = config or CoreConfig()
         self.model = Model.from_profile(profile)
         self.filter = SafetyFilter(profile, barriers, nominal_timeout=self.cfg.cmd_timeout)
+        self.noise_scale = noise_scale
         self.estimator = StateEstimator(profile, noise_scale=noise_scale)
+        self._newest_stamp: float | None = None   # the newest telemetry time_boot_ms (s)
         self.counters = CoreCounters()
         self.system_id = 1                    # learnt from the autopilot's HEARTBEAT
         self.autopilot: int | None = None
@@ -188,6 +192,11 @@ class CompanionCore:
         if mtype == "PARAM_VALUE" and self.dialect == "ardupilot" and param_id(msg) == "ATC_ANGLE_BOOST":
             self._angle_boost = bool(int(msg.param_value))
             return out
+        if mtype in ("ATTITUDE", "LOCAL_POSITION_NED"):
+            t = msg.time_boot_ms / 1000.0
+            if self._newest_stamp is not None and t < self._newest_stamp - REBOOT_BACKSTEP:
+                out += self._on_time_reset(t)
+            self._newest_stamp = t if self._newest_stamp is None else max(self._newest_stamp, t)
         if mtype == "ATTITUDE":
             t = msg.time_boot_ms / 1000.0
             if self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
@@ -207,6 +216,19 @@ class CompanionCore:
                     self._unpaired = 0
                     out += self._on_tick(t, now)
         return out
+
+    def _on_time_reset(self, t: float) -> list[Out]:
+        """The vehicle's clock went back (a reboot, a SITL restart): the estimator would reject every
+        sample as out of order (measured: 8.4 s blind, then +1 m in altitude).  Start it afresh from this
+        sample, so the next pair of telemetry messages (one period) gives an estimate again."""
+        old = self._newest_stamp
+        self.estimator = StateEstimator(self.profile, noise_scale=self.noise_scale)
+        self._newest_stamp = t
+        self._att_t = self._pos_t = self._last_tick_t = None
+        self._pending_tick = None
+        self.counters.time_resets += 1
+        return self._say(mavlink.MAV_SEVERITY_WARNING,
+                         f"vehicle time went back {old:.1f} -> {t:.1f} s (reboot?): estimator restarted")
 
     @property
     def angle_boost(self) -> bool:

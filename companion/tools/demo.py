@@ -154,14 +154,16 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
                 progress(scn.name, _last_t(run / "truth.csv"), scn.duration)
             time.sleep(0.25)
         summary = pilot.stdout.read().decode(errors="replace")
-        if pilot.returncode != 0:
+        # 3: the pilot saw the flight leave its safe set on telemetry (pilot.EXIT_UNSAFE). The flight was
+        # flown; it is judged on the truth like any other, and its status is kept in run.json.
+        if pilot.returncode not in (0, 3):
             raise DemoError(f"{scn.name}: the pilot failed (status {pilot.returncode}):\n{kids.last_words('fly')}")
     finally:
         kids.stop()
     m = T0_RE.search(summary)
     (run / "run.json").write_text(json.dumps({
         "scenario": scn.name, "reference_t0": float(m.group(1)) if m else 0.0, "lockstep": not realtime,
-        "noise": noise, "companion": companion, "pilot": summary.strip(),
+        "noise": noise, "companion": companion, "pilot": summary.strip(), "pilot_status": pilot.returncode,
         "commands": {"plant": plant, "companion": comp if companion else None, "fly": fly},
     }, indent=2) + "\n")
     return run
