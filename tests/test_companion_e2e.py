@@ -21,6 +21,7 @@ import random
 import select
 import signal
 import socket
+import struct
 import sys
 import time
 from pathlib import Path
@@ -833,3 +834,50 @@ def test_limit_changed_in_flight_and_barrier_values(procs, rigs, scenario, tmp_p
     assert x_max <= 1.0 + 0.005, x_max
     assert x_max > 0.9                         # and the commander really pushed it there
     assert tail[-1]["t"] - t_entered > 2.5
+
+
+def test_if_the_companion_dies_the_vehicle_brakes_and_holds(procs, rigs, scenario, tmp_path):
+    """At start-up the companion sets the vehicle's own offboard-loss failsafe to a braking hold (PX4:
+    COM_OF_LOSS_T 0.2 s, COM_OBL_RC_ACT 5 = Hold) and says so; after `kill -9` of the companion mid-flight
+    the vehicle (the plant's truth) brakes and holds instead of coasting on its last command (measured
+    before: 5 m out).  Until the timeout it flies on the last body rates: the timeout is kept short."""
+    plant, port = start_plant(procs, scenario, tmp_path, "--rate-hz", "100")
+    rig = rigs(procs, "--scenario", str(scenario), vehicle_port=port, nominal=cascade_toward((1.8, 0.0, -3.0)))
+    rig.up()
+    assert rig.pump(5.0, until=lambda: first_text(rig.gcs, "vehicle failsafe if this companion stops")), \
+        rig.comp.stderr()
+    text = first_text(rig.gcs, "vehicle failsafe if this companion stops")[1]
+    assert "COM_OBL_RC_ACT 5" in text and "COM_OF_LOSS_T 0.2" in text
+    # The vehicle's own parameters say so too (read through the companion, as a GCS would).
+    t_ask = time.monotonic()
+    for name in (b"COM_OBL_RC_ACT", b"COM_OF_LOSS_T"):
+        rig.gcs.send(apm.MAVLink_param_request_read_message(1, 1, name, -1))
+    values = lambda: {m.param_id: m for _, _, m in rig.gcs.of("PARAM_VALUE", t_ask) if m.get_srcComponent() == 1}  # noqa: E731
+    assert rig.pump(3.0, until=lambda: {"COM_OBL_RC_ACT", "COM_OF_LOSS_T"} <= set(values()))
+    v = values()
+    assert struct.unpack("<i", struct.pack("<f", v["COM_OBL_RC_ACT"].param_value))[0] == 5   # PX4: byte-wise INT32
+    assert abs(v["COM_OF_LOSS_T"].param_value - 0.2) < 1e-6
+    assert rig.pump(10.0, until=lambda: rig.last_lpn is not None and rig.last_lpn.vx > 0.6), "never got going"
+    ms_kill, vx_kill, x_kill = rig.last_lpn.time_boot_ms, rig.last_lpn.vx, rig.last_lpn.x
+    rig.comp.proc.kill()                        # SIGKILL: no goodbye, no last command
+    rig.comp.proc.wait(timeout=5)
+    time.sleep(4.0)
+    assert plant.stop(signal.SIGTERM, check=True) == 0, plant.stderr()
+    truth = read_truth(tmp_path / "truth.csv")
+    after = [r for r in truth if r["t"] >= ms_kill / 1000]
+    assert after[-1]["t"] - ms_kill / 1000 > 3.5
+    v0 = after[0]["vx"]
+    # For COM_OF_LOSS_T the last command flies on (at most ~g of horizontal acceleration: 45° of tilt), then
+    # the Hold brakes at the plant's lean limit (3 m/s²) after its tilt lag (the plant's failsafe tests
+    # measure ~0.35 m at 2 m/s) — a coast would go v·4 s.
+    T, a = 0.2, 9.81
+    v1 = v0 + a * T
+    bound = v0 * T + 0.5 * a * T * T + v1 * v1 / (2 * 3.0) + 0.35
+    travel = max(r["x"] for r in after) - after[0]["x"]
+    last2 = [r for r in after if r["t"] >= after[-1]["t"] - 1.5]
+    drift = max(r["x"] for r in last2) - min(r["x"] for r in last2)
+    print(f"\ncompanion killed at x {x_kill:.2f} m, vx {vx_kill:.2f} m/s: the vehicle travelled {travel:.3f} m "
+          f"(bound {bound:.3f}), then drifted {drift * 1000:.1f} mm in 1.5 s, |v| {math.hypot(last2[-1]['vx'], last2[-1]['vy']):.3f} m/s")
+    assert travel <= bound, (travel, bound)
+    assert math.hypot(last2[-1]["vx"], last2[-1]["vy"]) < 0.05 and drift < 0.05
+    assert "Hold" in plant.stderr() or any("Hold" in s for _, s in rig.gcs.texts()), plant.stderr()[-2000:]

@@ -24,6 +24,7 @@ directly.  What it does (issue 4):
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 from mavlink_msgs.attitude import euler_to_quat
@@ -50,7 +51,24 @@ STATUSTEXT_MIN_GAP = 1.0     # s between repeats of one kind of complaint
 HOLD_LATCH_SPEED = 0.3       # m/s: below it the braking hold latches its hold point
 ARDUPILOT_STREAM_HZ = 100.0  # ATTITUDE and LOCAL_POSITION_NED rate asked of an ArduPilot vehicle
 SIM_STATE_HZ = 50.0          # a SITL's SIM_STATE (the simulator's truth) for the tlog
+# If the companion dies, the vehicle must brake, not coast on its last command: at start-up the companion
+# sets the autopilot's own offboard-loss failsafe (PX4 COM_OF_LOSS_T then COM_OBL_RC_ACT 5 = Hold, which
+# brakes and holds position without an RC link; ArduPilot GUID_TIMEOUT, after which ArduCopter levels and
+# holds altitude but, with no parameter to change that, not position) and says what it set.
+VEHICLE_LOSS_S = 0.2          # s: short, since until then the vehicle flies on the last rates (a spin)
+PX4_HOLD = 5
+FAILSAFE_RETRY = 1.0         # s between PARAM_SETs until the vehicle's PARAM_VALUE confirms
+FAILSAFE_TRIES = 10
 REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
+
+
+def _int_bytes(v: float) -> float:
+    """An INT32 parameter as PX4 carries it in PARAM_SET/PARAM_VALUE: its four bytes in the float field."""
+    return struct.unpack("<f", struct.pack("<i", int(v)))[0]
+
+
+def _bytes_int(v: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", v))[0]
 
 
 @dataclass
@@ -109,6 +127,9 @@ class CompanionCore:
         self.dialect: str | None = None
         self.thrust_ok: bool | None = None     # None: not known yet (ArduPilot: GUID_OPTIONS pending)
         self._next_guid_query = 0.0
+        self._failsafe_want: dict[str, tuple[float, int]] = {}   # name -> (value, MAV_PARAM_TYPE) not yet confirmed
+        self._next_failsafe = 0.0
+        self._failsafe_tries = 0
         self._angle_boost = True                # ArduPilot's ATC_ANGLE_BOOST, as its PARAM_VALUE said
         self.engaged = False                  # a commander has sent nominals: we command the vehicle
         self.hold: str | None = None          # None | "commander" | "telemetry"
@@ -187,6 +208,8 @@ class CompanionCore:
                 self.autopilot = msg.autopilot
                 out += self._on_dialect(now)
             return out
+        if mtype == "PARAM_VALUE" and param_id(msg) in self._failsafe_want:
+            return out + self._on_failsafe_value(param_id(msg), msg)
         if mtype == "PARAM_VALUE" and self.dialect == "ardupilot" and param_id(msg) == "GUID_OPTIONS":
             return out + self._on_guid_options(int(msg.param_value))
         if mtype == "PARAM_VALUE" and self.dialect == "ardupilot" and param_id(msg) == "ATC_ANGLE_BOOST":
@@ -235,7 +258,39 @@ class CompanionCore:
         """ArduCopter boosts the thrust it is given by 1/cos(tilt) (ATC_ANGLE_BOOST, default on)."""
         return self.dialect == "ardupilot" and self._angle_boost
 
+    def _failsafe_set(self) -> list[Out]:
+        out = []
+        for name, (value, ptype) in self._failsafe_want.items():
+            wire = _int_bytes(value) if (ptype == mavlink.MAV_PARAM_TYPE_INT32 and self.dialect == "px4") else value
+            out.append(Out(VEHICLE, msg=mavlink.MAVLink_param_set_message(self.system_id, COMP_AUTOPILOT,
+                                                                          name.encode(), wire, ptype)))
+        return out
+
+    def _on_failsafe_value(self, name: str, msg) -> list[Out]:
+        value, ptype = self._failsafe_want[name]
+        got = float(msg.param_value)
+        if msg.param_type == mavlink.MAV_PARAM_TYPE_INT32 and self.dialect == "px4":
+            got = float(_bytes_int(got))          # PX4 sends integers byte-wise
+        if abs(got - value) > 1e-6:
+            return []                             # not (yet) what we asked: asked again by tick()
+        del self._failsafe_want[name]
+        if self._failsafe_want:
+            return []
+        if self.dialect == "px4":
+            what = (f"offboard loss after {VEHICLE_LOSS_S:g} s -> Hold (COM_OF_LOSS_T {VEHICLE_LOSS_S:g}, "
+                    f"COM_OBL_RC_ACT {PX4_HOLD}): brakes and holds position")
+        else:
+            what = (f"no attitude target for {VEHICLE_LOSS_S:g} s -> level, altitude held, position NOT held "
+                    f"(GUID_TIMEOUT {VEHICLE_LOSS_S:g}; ArduCopter has no braking choice here)")
+        return self._say(mavlink.MAV_SEVERITY_INFO, f"vehicle failsafe if this companion stops: {what}")
+
     def _on_dialect(self, now: float) -> list[Out]:
+        if self.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+            self._failsafe_want = {"COM_OF_LOSS_T": (VEHICLE_LOSS_S, mavlink.MAV_PARAM_TYPE_REAL32),
+                                   "COM_OBL_RC_ACT": (float(PX4_HOLD), mavlink.MAV_PARAM_TYPE_INT32)}
+        elif self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            self._failsafe_want = {"GUID_TIMEOUT": (VEHICLE_LOSS_S, mavlink.MAV_PARAM_TYPE_REAL32)}
+        self._next_failsafe, self._failsafe_tries = now, 0
         if self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
             self.dialect, self.thrust_ok = "ardupilot", None
             self._next_guid_query = now
@@ -446,6 +501,15 @@ class CompanionCore:
     def tick(self, now: float) -> list[Out]:
         """Call often (every loop turn): heartbeats, barrier values, lockstep deadline, telemetry failsafe."""
         out: list[Out] = []
+        if self._failsafe_want and now >= self._next_failsafe:
+            self._next_failsafe = now + FAILSAFE_RETRY
+            self._failsafe_tries += 1
+            if self._failsafe_tries <= FAILSAFE_TRIES:
+                out += self._failsafe_set()
+            else:
+                out += self._say(mavlink.MAV_SEVERITY_CRITICAL, "could not set the vehicle's offboard-loss failsafe ("
+                                 + ", ".join(self._failsafe_want) + "): if this companion stops, it may coast")
+                self._failsafe_want = {}
         if self.dialect == "ardupilot" and not self.thrust_ok and now >= self._next_guid_query:
             self._next_guid_query = now + 2.0
             out += self._guid_query()
