@@ -67,6 +67,7 @@ def cmd_sim(args) -> int:
 
 def cmd_run(args) -> int:
     from .runtime import process   # the companion's flight path: never imports plant
+    from .runtime.signals import stop_on_signals
 
     cfg, barrier_cfgs = process.load_config(args.config)
     if args.scenario:
@@ -86,18 +87,8 @@ def cmd_run(args) -> int:
     proc = process.CompanionProcess(core, args.vehicle, args.commander, gcs,
                                     log=(lambda *a, **k: None) if args.quiet else print, tlog=args.tlog,
                                     records=args.records)
-    # SIGTERM (a supervisor, the demo) and SIGINT (Ctrl-C) stop the loop cleanly: counters said, tlog
-    # flushed; exit 130 after SIGINT, as a shell expects.  Installed explicitly: a process started in the
-    # background of a non-interactive shell inherits SIGINT ignored, and Python then never raises
-    # KeyboardInterrupt.
-    stopped_by = []
-
-    def stop(signum, _frame):
-        stopped_by.append(signum)
-        proc.running = False
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    # SIGTERM and SIGINT stop the loop cleanly: counters said, tlog flushed.
+    stopped_by = stop_on_signals(proc)
     proc.run()
     return 130 if signal.SIGINT in stopped_by else 0
 

@@ -25,6 +25,8 @@ import socket
 import time
 from dataclasses import dataclass
 
+from ..runtime.signals import stop_on_signals
+
 AB, BA = "a->b", "b->a"          # a datagram received on side a goes out on side b, and back
 DIRECTIONS = (AB, BA)
 FAULTS = ("loss", "delay", "jitter", "reorder", "duplicate")
@@ -337,17 +339,9 @@ def run(args) -> int:
         proxy = FaultProxy(args.a, args.b, FaultModel(faults, seed), stats_every=stats_every)
     except ValueError as e:
         raise ValueError(f"faultproxy {e}") from None
-    # SIGTERM (a supervisor, a test) and SIGINT (Ctrl-C) end the loop; the final counters line follows.
-    # Installed explicitly, as `run` does (a background child inherits SIGINT ignored), and before the
-    # banner: whoever waits for it may signal at once.
-    stopped_by = []
-
-    def stop(signum, _frame):
-        stopped_by.append(signum)
-        proxy.running = False
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    # SIGTERM and SIGINT end the loop (the final counters line follows), installed before the banner:
+    # whoever waits for it may signal at once.
+    stopped_by = stop_on_signals(proxy)
     print(proxy.banner(seed), flush=True)
     proxy.run()
     return 130 if signal.SIGINT in stopped_by else 0
