@@ -881,3 +881,32 @@ def test_if_the_companion_dies_the_vehicle_brakes_and_holds(procs, rigs, scenari
     assert travel <= bound, (travel, bound)
     assert math.hypot(last2[-1]["vx"], last2[-1]["vy"]) < 0.05 and drift < 0.05
     assert "Hold" in plant.stderr() or any("Hold" in s for _, s in rig.gcs.texts()), plant.stderr()[-2000:]
+
+
+def test_a_lowered_telemetry_rate_is_re_requested_and_not_flown_on(procs, rigs, scenario):
+    """MAVProxy with its defaults re-requests every stream at 4 Hz on a shared link (measured: the
+    companion's 100 Hz fell to 4 Hz and the hover crashed, no warning).  The companion says so, asks the
+    vehicle for the old rate again (SET_MESSAGE_INTERVAL for ATTITUDE and LOCAL_POSITION_NED), and below
+    20 Hz sends nothing, so the vehicle's own failsafe holds; at the old rate again, it commands again."""
+    rig = rigs(procs, "--scenario", str(scenario))
+    rig.cmdr_mode = "stream"
+    rig.up()
+    assert rig.pump(3.0, until=lambda: len(rig.vehicle_sats()) > 100)
+    rig.tlm_hz = 4.0                                   # someone lowered the streams
+    t_low = time.monotonic()
+    assert rig.pump(3.0, until=lambda: first_text(rig.gcs, "telemetry at", t_low)), [s for _, s in rig.gcs.texts(t_low)]
+    text = first_text(rig.gcs, "telemetry at", t_low)[1]
+    assert "was " in text and "asking the vehicle again" in text, text
+    assert rig.pump(3.0, until=lambda: first_text(rig.gcs, "not commanding below 20 Hz", t_low))
+    t_said = first_text(rig.gcs, "not commanding below 20 Hz", t_low)[0]
+    asks = [m for _, _, m in rig.veh.of("COMMAND_LONG", t_low) if m.command == apm.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert {int(m.param1) for m in asks} == {30, 32} and all(abs(m.param2 - 1e4) < 2e3 for m in asks), asks
+    rig.pump(1.5)
+    quiet_from = t_said + 0.1
+    assert [m for t, _, m in rig.veh.of("SET_ATTITUDE_TARGET", quiet_from)
+            if m.get_srcComponent() == COMPANION] == []    # not flown on 4 Hz
+    rig.tlm_hz = 100.0                                 # the vehicle honours the request
+    t_back = time.monotonic()
+    assert rig.pump(3.0, until=lambda: first_text(rig.gcs, "telemetry back at", t_back))
+    assert rig.pump(2.0, until=lambda: len([1 for t, _, m in rig.veh.of("SET_ATTITUDE_TARGET", t_back)
+                                            if m.get_srcComponent() == COMPANION]) > 20)

@@ -59,6 +59,15 @@ VEHICLE_LOSS_S = 0.2          # s: short, since until then the vehicle flies on 
 PX4_HOLD = 5
 FAILSAFE_RETRY = 1.0         # s between PARAM_SETs until the vehicle's PARAM_VALUE confirms
 FAILSAFE_TRIES = 10
+# Telemetry rate (design.md §5): the loop's promise needs ticks.  Someone else on the link can lower the
+# streams (MAVProxy re-requests every stream at 4 Hz every 15 s: measured, the hover then crashed).  Below
+# RATE_LOW_SHARE of the best rate seen the companion asks the vehicle again (SET_MESSAGE_INTERVAL) and says
+# so; below RATE_MIN_HZ it stops commanding, so the vehicle's own offboard-loss failsafe (set above) brakes
+# and holds, until the rate is back.
+RATE_WINDOW = 1.0            # s of wall time the rate is counted over
+RATE_LOW_SHARE = 0.5
+RATE_MIN_HZ = 20.0
+RATE_ASK_PERIOD = 1.0        # s between re-requests while the rate is low
 REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
 
 
@@ -130,6 +139,11 @@ class CompanionCore:
         self._failsafe_want: dict[str, tuple[float, int]] = {}   # name -> (value, MAV_PARAM_TYPE) not yet confirmed
         self._next_failsafe = 0.0
         self._failsafe_tries = 0
+        self._tick_walls: list[float] = []     # wall times of the ticks in the last RATE_WINDOW
+        self._best_rate = 0.0
+        self.rate_low: float | None = None     # the low rate measured, while it is low
+        self._next_rate_ask = 0.0
+        self._rate_since: float | None = None  # wall time the rate has been counted from
         self._angle_boost = True                # ArduPilot's ATC_ANGLE_BOOST, as its PARAM_VALUE said
         self.engaged = False                  # a commander has sent nominals: we command the vehicle
         self.hold: str | None = None          # None | "commander" | "telemetry"
@@ -331,8 +345,14 @@ class CompanionCore:
             # The same tick again (a lockstep plant re-sends it when our answer was lost).
             return list(self._last_answer) if self._pending_tick is None else []
         self._last_tick_t = t
+        self._tick_walls.append(now)
         out = []
+        if self._rate_since is None:
+            self._rate_since = now
         if self.hold == "telemetry":
+            # Back from silence: that gap is the blind hold's business, not a lowered rate.
+            self._tick_walls[:] = [now]
+            self._rate_since, self.rate_low = now, None
             self.hold = None
             out += self._say(mavlink.MAV_SEVERITY_NOTICE, "telemetry back: resuming")
         state = self.estimator.state()
@@ -348,6 +368,8 @@ class CompanionCore:
 
     def _answer_state(self, state: VehicleState, now: float) -> list[Out]:
         self._pending_tick = None
+        if self.rate_low is not None and self.rate_low < RATE_MIN_HZ:
+            return []                        # too few ticks to keep the promise: the vehicle's failsafe holds
         res = self.filter.on_state(state)
         if res is None:                      # nominal stale: the commander is silent
             return self._commander_hold(state, now)
@@ -467,7 +489,7 @@ class CompanionCore:
         if self.hold == "commander":
             self.hold = None
             out += self._say(mavlink.MAV_SEVERITY_NOTICE, "commander back: resuming")
-        if self.hold == "telemetry":
+        if self.hold == "telemetry" or (self.rate_low is not None and self.rate_low < RATE_MIN_HZ):
             return out
         st = self.filter.state
         return out + self._send_safe(*res, st.t, now)
@@ -498,9 +520,38 @@ class CompanionCore:
         return out + [Out(GROUND, msg=param_value(name, self.get_param(name), names.index(name), len(names)))]
 
     # -- periodic --------------------------------------------------------------------------------
+    def _watch_rate(self, now: float) -> list[Out]:
+        """The telemetry rate over the last RATE_WINDOW: re-requested and said when someone lowered it."""
+        w = self._tick_walls
+        while w and w[0] < now - RATE_WINDOW:
+            w.pop(0)
+        if self._rate_since is None or now - self._rate_since < RATE_WINDOW or self.cfg.lockstep_wait > 0:
+            return []                        # (lockstep: the rate is the pilot's pace, not the vehicle's)
+        rate = len(w) / RATE_WINDOW
+        self._best_rate = max(self._best_rate, rate)
+        out = []
+        low = self._best_rate >= 2 * RATE_MIN_HZ and rate < RATE_LOW_SHARE * self._best_rate
+        if low and now >= self._next_rate_ask:
+            self._next_rate_ask = now + RATE_ASK_PERIOD
+            if self.rate_low is None:
+                out += self._say(mavlink.MAV_SEVERITY_WARNING,
+                                 f"telemetry at {rate:.0f} Hz, was {self._best_rate:.0f} Hz: asking the vehicle again")
+            out += [Out(VEHICLE, msg=mavlink.MAVLink_command_long_message(
+                self.system_id, COMP_AUTOPILOT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid),
+                1e6 / self._best_rate, 0, 0, 0, 0, 0)) for mid in (30, 32)]   # ATTITUDE, LOCAL_POSITION_NED
+        if low:
+            if rate < RATE_MIN_HZ and (self.rate_low is None or self.rate_low >= RATE_MIN_HZ):
+                out += self._say(mavlink.MAV_SEVERITY_CRITICAL, f"telemetry at {rate:.0f} Hz: not commanding below "
+                                 f"{RATE_MIN_HZ:g} Hz (the vehicle's own failsafe holds)")
+            self.rate_low = rate
+        elif self.rate_low is not None:
+            self.rate_low = None
+            out += self._say(mavlink.MAV_SEVERITY_NOTICE, f"telemetry back at {rate:.0f} Hz: commanding")
+        return out
+
     def tick(self, now: float) -> list[Out]:
         """Call often (every loop turn): heartbeats, barrier values, lockstep deadline, telemetry failsafe."""
-        out: list[Out] = []
+        out: list[Out] = self._watch_rate(now) if self.engaged else []
         if self._failsafe_want and now >= self._next_failsafe:
             self._next_failsafe = now + FAILSAFE_RETRY
             self._failsafe_tries += 1
