@@ -10,6 +10,7 @@ Bad profiles, scenarios or options are a clear message on stderr and exit status
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -22,16 +23,22 @@ DEFAULT_FLY_CONNECT = "udpin:127.0.0.1:14540"   # MAVSDK's offboard port (it lis
 PAPER_EXPERIMENTS = ("altitude", "lateral-position", "lateral-velocity", "unified")
 
 
-def _noise(value: str) -> float:
-    if value == "none":
-        return 0.0
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--noise takes 'none' or a scale >= 0, got {value!r}") from None
-    if not x >= 0:
-        raise argparse.ArgumentTypeError(f"--noise takes 'none' or a scale >= 0, got {value!r}")
-    return x
+def _nonneg(flag: str, what: str, words: dict[str, float] | None = None):
+    """An argparse type: a number >= 0 (inf allowed), or one of ``words``; the error names the flag."""
+    def parse(value: str) -> float:
+        if words and value in words:
+            return words[value]
+        try:
+            x = float(value)
+        except ValueError:
+            x = math.nan
+        if not x >= 0:
+            raise argparse.ArgumentTypeError(f"{flag} takes {what}, got {value!r}")
+        return x
+    return parse
+
+
+_noise = _nonneg("--noise", "'none' or a scale >= 0", {"none": 0.0})
 
 
 def _scenarios(names: list[str]) -> list[str]:
@@ -115,14 +122,7 @@ def _seconds(value: str) -> float:
     return x
 
 
-def _tolerance(value: str) -> float:
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--safe-tolerance takes a number >= 0 (or inf), got {value!r}") from None
-    if not x >= 0:
-        raise argparse.ArgumentTypeError(f"--safe-tolerance takes a number >= 0 (or inf), got {value!r}")
-    return x
+_tolerance = _nonneg("--safe-tolerance", "a number >= 0 (or inf)")
 
 
 FLY_EPILOG = """exit status:
