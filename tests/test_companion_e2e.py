@@ -910,3 +910,37 @@ def test_a_lowered_telemetry_rate_is_re_requested_and_not_flown_on(procs, rigs, 
     assert rig.pump(3.0, until=lambda: first_text(rig.gcs, "telemetry back at", t_back))
     assert rig.pump(2.0, until=lambda: len([1 for t, _, m in rig.veh.of("SET_ATTITUDE_TARGET", t_back)
                                             if m.get_srcComponent() == COMPANION]) > 20)
+
+
+def test_a_flood_on_a_ground_socket_does_not_starve_the_vehicle_loop(procs, rigs, scenario):
+    """Measured before: 50,000 datagrams at the companion stalled it 857 ms, a false "telemetry silent" and a
+    blind hold.  Work per wake-up is bounded, vehicle first: through a flood of valid PARAM_REQUEST_LISTs (each
+    one costs the companion a whole parameter list) the vehicle keeps getting safe commands."""
+    rig = rigs(procs, "--scenario", str(scenario))
+    rig.cmdr_mode = "stream"
+    rig.up()
+    assert rig.pump(3.0, until=lambda: len(rig.vehicle_sats()) > 100)
+    flood = rig.gcs.frame(apm.MAVLink_param_request_list_message(1, COMPANION))
+    flooder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)   # any local socket may send to a udpout link
+    t0 = time.monotonic()
+    try:
+        sent = 0
+        while sent < 50_000 and time.monotonic() - t0 < 8.0:
+            for _ in range(500):
+                try:
+                    flooder.sendto(flood, rig.gcs.addr)
+                    sent += 1
+                except BlockingIOError:
+                    break
+            rig.pump(0.005)
+        t1 = time.monotonic()
+        rig.pump(1.0)
+    finally:
+        flooder.close()
+    cmds = sorted(t for t, _, m in rig.vehicle_sats(t0) if m.get_srcComponent() == COMPANION)
+    gaps = [b - a for a, b in zip(cmds, cmds[1:])] + [t1 - cmds[-1]] if cmds else [t1 - t0]
+    print(f"\nflood: {sent} PARAM_REQUEST_LISTs in {t1 - t0:.2f} s; safe commands meanwhile {len(cmds)}, "
+          f"longest gap {max(gaps) * 1000:.0f} ms")
+    assert sent >= 10_000
+    assert not first_text(rig.gcs, "telemetry silent", t0) and not first_text(rig.cmdr, "telemetry silent", t0)
+    assert max(gaps) < 0.1, max(gaps)       # 10 telemetry ticks: measured 17 ms (229 ms unbounded, 1.7 s unthrottled)

@@ -64,6 +64,7 @@ FAILSAFE_TRIES = 10
 # RATE_LOW_SHARE of the best rate seen the companion asks the vehicle again (SET_MESSAGE_INTERVAL) and says
 # so; below RATE_MIN_HZ it stops commanding, so the vehicle's own offboard-loss failsafe (set above) brakes
 # and holds, until the rate is back.
+PARAM_LIST_GAP = 0.5         # s: PARAM_REQUEST_LISTs closer than this are answered once
 RATE_WINDOW = 1.0            # s of wall time the rate is counted over
 RATE_LOW_SHARE = 0.5
 RATE_MIN_HZ = 20.0
@@ -103,6 +104,7 @@ class CoreCounters:
     params_refused: int = 0
     infeasible: int = 0
     intervened: int = 0
+    param_lists_ignored: int = 0  # PARAM_REQUEST_LISTs within PARAM_LIST_GAP of the last answered one
     time_resets: int = 0         # the vehicle's clock went back (a reboot): estimator restarted
 
 
@@ -143,6 +145,7 @@ class CompanionCore:
         self._best_rate = 0.0
         self.rate_low: float | None = None     # the low rate measured, while it is low
         self._next_rate_ask = 0.0
+        self._last_param_list = -math.inf
         self._rate_since: float | None = None  # wall time the rate has been counted from
         self._angle_boost = True                # ArduPilot's ATC_ANGLE_BOOST, as its PARAM_VALUE said
         self.engaged = False                  # a commander has sent nominals: we command the vehicle
@@ -444,7 +447,7 @@ class CompanionCore:
             return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {mtype}: it would bypass the barriers",
                              key=mtype, now=now)
         if mtype in PARAM_MSGS and self._ours(msg):
-            return self._on_param(msg)
+            return self._on_param(msg, now)
         if mtype in ("COMMAND_LONG", "COMMAND_INT") and self._ours(msg):
             ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0,
                                                       msg.get_srcSystem(), msg.get_srcComponent())
@@ -452,7 +455,7 @@ class CompanionCore:
         out = [Out(VEHICLE, raw=raw)]
         self.counters.to_vehicle += 1
         if mtype == "PARAM_REQUEST_LIST" and getattr(msg, "target_component", None) == 0:
-            out += self._on_param(msg)     # broadcast: the vehicle answers, and so do we
+            out += self._on_param(msg, now)     # broadcast: the vehicle answers, and so do we
         return out
 
     def _on_setpoint(self, msg, now: float) -> list[Out]:
@@ -494,10 +497,16 @@ class CompanionCore:
         st = self.filter.state
         return out + self._send_safe(*res, st.t, now)
 
-    def _on_param(self, msg) -> list[Out]:
+    def _on_param(self, msg, now: float) -> list[Out]:
         names = self.param_names()
         mtype = msg.get_type()
         if mtype == "PARAM_REQUEST_LIST":
+            # One whole list per PARAM_LIST_GAP: each request costs ~50 PARAM_VALUEs to every ground endpoint,
+            # so a flood of them would starve the loop (a GCS that missed some asks for them by READ).
+            if now - self._last_param_list < PARAM_LIST_GAP:
+                self.counters.param_lists_ignored += 1
+                return []
+            self._last_param_list = now
             return [Out(GROUND, msg=param_value(n, self.get_param(n), i, len(names))) for i, n in enumerate(names)]
         if mtype == "PARAM_REQUEST_READ":
             name = param_id(msg) if msg.param_index < 0 else (

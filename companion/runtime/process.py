@@ -39,6 +39,10 @@ DEFAULT_VEHICLE = "udpout:127.0.0.1:14560"     # the bundled plant's default (ud
 DEFAULT_COMMANDER = "udpout:127.0.0.1:14540"   # like PX4 SITL: MAVSDK listens on 14540
 DEFAULT_GCS = "udpout:127.0.0.1:14550"         # QGroundControl / MAVProxy listen on 14550
 REPORT_PERIOD = 5.0
+# Bounded work per wake-up, vehicle first: the vehicle link is drained completely, each ground link for at
+# most GROUND_BATCH datagrams (the rest wait for the next turn, or the kernel drops them).  Draining a
+# 50,000-datagram flood on a ground socket in one turn stalled the loop 857 ms: a false "telemetry silent".
+GROUND_BATCH = 64
 
 
 def load_config(path: str | None) -> tuple[CoreConfig, tuple]:
@@ -107,7 +111,7 @@ class CompanionProcess:
                 tlog.write(r.raw)
             self.dispatch(self.core.from_vehicle(r.msg, r.raw, now))
         for g in self.ground:
-            for r in g.recv():
+            for r in g.recv(GROUND_BATCH):
                 if tlog:
                     tlog.write(r.raw)
                 self.dispatch(self.core.from_ground(r.msg, r.raw, now))
