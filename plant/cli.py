@@ -90,6 +90,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=_positive, default=1.0, help="real-time factor (default 1)")
     p.add_argument("--lockstep", action="store_true", help="advance only when the answer to the last "
                    "telemetry tick has arrived (design.md §5)")
+    p.add_argument("--clock-start", choices=("setpoint", "launch"),
+                   help="real time: start the clock at the first valid setpoint (as lockstep does; the default "
+                   "for an airborne start) or at launch (the default on the ground, as a SITL)")
     p.add_argument("--lockstep-timeout", type=_positive, default=1.0, help="wall s (default 1.0)")
     p.add_argument("--dialect", choices=sorted(DIALECTS), default="px4",
                    help="which autopilot to emulate in HEARTBEAT/modes (default px4)")
@@ -157,8 +160,12 @@ def main(argv: list[str] | None = None) -> int:
     for link in links:
         host, port = link.local_address[:2]
         print(f"quad-plant: link {link.conn} local {host}:{port}", flush=True)
+    on_setpoint = (args.clock_start or ("setpoint" if ap.armed else "launch")) == "setpoint"
+    if not args.lockstep:
+        print(f"quad-plant: real-time clock starts at {'the first valid setpoint' if on_setpoint else 'launch'}",
+              flush=True)
     node = Node(vehicle, links, lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout,
-                speed=args.speed, duration=duration, truth=truth)
+                speed=args.speed, duration=duration, truth=truth, start_on_setpoint=on_setpoint)
     try:
         node.run()
     finally:

@@ -15,7 +15,10 @@ non-finite or out-of-range fields, invalid type_masks) never stops the plant: it
 rejected setpoints are never applied, and a rate-limited STATUSTEXT (and a stderr line) says so.
 
 Clock (design.md §5), timestamps always sim time:
-* real time: the sim follows the wall clock × ``speed``; inputs are polled between ticks.
+* real time: the sim follows the wall clock × ``speed``; inputs are polled between ticks.  With
+  ``start_on_setpoint`` (the default for a scenario's airborne start) the clock starts, as in
+  lockstep, with the first valid SET_ATTITUDE_TARGET: the scenario's initial state is where the
+  controller takes over.
 * lockstep: sim time starts with the first valid SET_ATTITUDE_TARGET.  After publishing tick k
   (stamped t_k) the plant waits for a SET_ATTITUDE_TARGET with time_boot_ms ≥ t_k (the answer to
   tick k) or ``lockstep_timeout`` wall seconds, applies the newest answer and steps to t_{k+1}.
@@ -109,8 +112,10 @@ class Counters:
 
 class Node:
     def __init__(self, vehicle, links: list[Link], *, lockstep: bool = False, lockstep_timeout: float = 1.0,
-                 speed: float = 1.0, duration: float | None = None, truth=None, log=sys.stderr):
+                 speed: float = 1.0, duration: float | None = None, truth=None, log=sys.stderr,
+                 start_on_setpoint: bool = False):
         self.v = vehicle
+        self.start_on_setpoint = start_on_setpoint
         self.links = links
         self.lockstep = lockstep
         self.lockstep_timeout = lockstep_timeout
@@ -496,6 +501,13 @@ class Node:
             if self.lockstep:
                 self._run_lockstep()
             else:
+                if self.start_on_setpoint:
+                    # A scenario's initial state is where the controller takes over: the clock waits for
+                    # the first valid setpoint as in lockstep (else the vehicle flies on uncommanded while
+                    # the companion and the pilot start: measured, 1 s at 1.8 m/s, +0.34 m unavoidable).
+                    first = self._wait_answer(first=True)
+                    if first is not None:
+                        self._apply(first)
                 self._run_realtime()
         finally:
             wall = time.monotonic() - wall0
