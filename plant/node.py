@@ -520,23 +520,33 @@ class Node:
                 self.truth.close()
 
     def _run_realtime(self) -> None:
-        period = 1.0 / self.v.rate_hz
-        wall0, sim0 = time.monotonic(), self.v.t
+        """Physics follows the wall clock step by step: before a setpoint is applied the vehicle is
+        stepped to the arrival's sim time, so it acts from then on (causal, as a real autopilot);
+        stepping whole ticks made a setpoint arriving mid-tick act from the tick's start."""
+        v = self.v
+        rate = self.speed * v.physics_hz                  # physics steps per wall second
+        spt = v.steps_per_tick
+        wall0, steps0 = time.monotonic(), v.steps
         while not self._done():
-            for sp in self.poll():
-                self._apply(sp)
-            target = sim0 + (time.monotonic() - wall0) * self.speed
-            n = 0
-            while self.v.t + period <= target + 1e-9 and n < 10 and not self._done():
-                self._tick()
-                n += 1
-            if target - self.v.t > max(0.5 * self.speed, 0.1):
+            target = steps0 + int((time.monotonic() - wall0) * rate)
+            if target - v.steps > max(0.5 * self.speed, 0.1) * v.physics_hz:
                 # Fell far behind (e.g. --speed beyond what the CPU gives): drop the backlog.
                 self.counters.overruns += 1
-                wall0, sim0 = time.monotonic(), self.v.t
+                wall0, steps0 = time.monotonic(), v.steps
+                target = v.steps
+            n = 0
+            while v.steps < target and n < 10 * spt and not self._done():
+                ended, msg = v.advance_step()
+                n += 1
+                if ended:
+                    if msg:
+                        self._announce(msg)
+                    self.publish_tick()
+            for sp in self.poll():
+                self._apply(sp)
             self.report()
-            if n < 10:       # caught up: sleep until the next tick is due, waking for input
-                due = wall0 + (self.v.t + period - sim0) / self.speed
+            if v.steps >= target:    # caught up: sleep until the next tick is due, waking for input
+                due = wall0 + ((v.steps // spt + 1) * spt - steps0) / rate
                 wait_any(self.links, max(0.0, due - time.monotonic()))
 
     def _run_lockstep(self) -> None:

@@ -4,7 +4,9 @@ Time is an integer count of physics steps (t = n / physics_hz, never accumulated
 point), and a telemetry tick is every ``steps_per_tick`` steps.  Per physics step, in this order:
 the autopilot's demand (rate loop with the true state), actuator saturation, one RK4 step with the
 inputs held (plant/dynamics.py), ground contact.  Setpoints and commands reach the autopilot
-between ticks (plant/node.py), so they take effect at the next tick.
+between ticks in lockstep (plant/node.py), so they take effect at the next tick; in real time the
+plant steps physics to the wall clock before it applies one (``advance_step``), so it acts from the
+physics step it arrived in, as an autopilot's rate loop picks up a setpoint at its next cycle.
 """
 from __future__ import annotations
 
@@ -43,6 +45,7 @@ class Vehicle:
         self.steps = 0
         self.ticks = 0
         self.applied = (0.0, (0.0, 0.0, 0.0))    # F, τ over the last physics step
+        self._fext = (0.0, 0.0, 0.0)               # the wind held over the current tick
 
     @property
     def t(self) -> float:
@@ -72,8 +75,21 @@ class Vehicle:
         """Step physics to the next telemetry tick; a STATUSTEXT-worthy message if the autopilot has one."""
         step = self.step
         fext = self.wind.current()          # held over the tick (the gust updates per tick)
-        for _ in range(self.steps_per_tick):
+        for _ in range(self.steps_per_tick - self.steps % self.steps_per_tick):
             step(fext)
+        return self._end_tick()
+
+    def advance_step(self) -> tuple[bool, str | None]:
+        """One physics step (real time: the plant steps to the wall clock, so a setpoint acts from the
+        step it arrives in, not from the tick before it); (a tick ended, the autopilot's message)."""
+        if self.steps % self.steps_per_tick == 0:
+            self._fext = self.wind.current()
+        self.step(self._fext)
+        if self.steps % self.steps_per_tick:
+            return False, None
+        return True, self._end_tick()
+
+    def _end_tick(self) -> str | None:
         self.ticks += 1
         self.wind.update(self.steps_per_tick * self.h)
         s = self.state
