@@ -63,3 +63,61 @@ def test_telemetry_slightly_out_of_order_is_not_a_reboot():
     tick(core, 10_000, 1.0, now)                 # a duplicate / late datagram (0.2 s old)
     assert core.counters.time_resets == 0
     assert core.estimator.counters.out_of_order >= 1
+
+
+def _engaged_core(defer: bool):
+    core = CompanionCore(PROFILE, BarrierSet(PROFILE, ()), CoreConfig())
+    core.defer = defer
+    feed(core, mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 129, 6 << 16,
+                                                 4, 3), 0.0)
+    return core
+
+
+def nominal(core, ms, now, q=0.0):
+    enc = new_encoder(245, 190)
+    raw = mavlink.MAVLink_set_attitude_target_message(ms, 1, 1, 128, [0, 0, 0, 0], 0.0, q, 0.0, 0.27).pack(enc)
+    out = []
+    for m in PARSER.parse_buffer(raw) or []:
+        out += core.from_ground(m, raw, now)
+    return out
+
+
+def safe_cmds(outs):
+    return [o.msg for o in outs if o.to == "vehicle" and o.msg is not None and o.msg.get_type() == "SET_ATTITUDE_TARGET"]
+
+
+def test_at_most_one_safe_command_per_telemetry_tick():
+    """Real time (no lockstep): a tick is answered with the newest nominal; a nominal arriving after that
+    answer waits for the next tick (measured: a second command within a tick put the truth +6.4 mm outside
+    against +1.3 mm with one).  The first nominal, with no answer yet for the tick, is answered at once."""
+    core = _engaged_core(defer=False)
+    now = 0.0
+    for k in range(3):
+        now += 0.004
+        tick(core, 1000 + 4 * k, 0.0, now)
+    first = safe_cmds(nominal(core, 1008, now + 0.001))
+    assert len(first) == 1                                   # engaged: answered at once
+    now += 0.004
+    assert len(safe_cmds(tick(core, 1012, 0.0, now))) == 1   # the tick, with the held nominal
+    assert safe_cmds(nominal(core, 1012, now + 0.001, q=0.5)) == []   # same tick: waits
+    now += 0.004
+    cmds = safe_cmds(tick(core, 1016, 0.0, now))
+    assert len(cmds) == 1 and cmds[0].body_pitch_rate > 0.1   # the next tick carries the new nominal
+
+
+def test_one_decision_per_wake_up_when_deferred():
+    """The shell drains every link, then asks for one decision: a tick and a nominal in one wake-up
+    make one command, certified with the newest nominal."""
+    core = _engaged_core(defer=True)
+    now = 0.0
+    for k in range(3):
+        now += 0.004
+        tick(core, 1000 + 4 * k, 0.0, now)
+    assert safe_cmds(nominal(core, 1008, now)) == []
+    assert len(safe_cmds(core.decide(now))) == 1
+    now += 0.004
+    outs = tick(core, 1012, 0.0, now) + nominal(core, 1012, now, q=0.5)
+    assert safe_cmds(outs) == []
+    cmds = safe_cmds(core.decide(now))
+    assert len(cmds) == 1 and cmds[0].body_pitch_rate > 0.1
+    assert core.decide(now) == []                            # nothing new: no second decision

@@ -180,8 +180,12 @@ class SafetyFilter:
 
     def on_nominal(self, cmd: RateCommand, t: float) -> tuple[RateCommand, FilterRecord] | None:
         """A new nominal (the newest wins); answered at once on the newest state, if any."""
-        self._nominal, self._nominal_t = cmd, t
+        self.set_nominal(cmd, t)
         return self._step() if self._state is not None else None
+
+    def set_nominal(self, cmd: RateCommand, t: float) -> None:
+        """A new nominal (the newest wins), to be answered on the next state."""
+        self._nominal, self._nominal_t = cmd, t
 
     def on_state(self, state: VehicleState) -> tuple[RateCommand, FilterRecord] | None:
         """A new state estimate; answered from the held nominal unless it is stale (then None)."""

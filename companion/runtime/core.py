@@ -13,8 +13,11 @@ directly.  What it does (issue 4):
   STATUSTEXT on intervention start/stop, infeasibility and failsafes, NAMED_VALUE_FLOAT with each
   active barrier's h, and the parameter protocol for every barrier setting.
 * **Estimation**: ATTITUDE + LOCAL_POSITION_NED → Kalman filter (commands sent = known input).
-* **The safety loop at telemetry rate** (design §5): every new state estimate is answered with a
-  fresh safe command from the newest nominal, and every nominal is answered at once.  In lockstep
+* **The safety loop at telemetry rate** (design §5): each telemetry tick is answered with one safe
+  command from the newest nominal, certified on the estimate predicted to the vehicle time the
+  command will act at (runtime/clock.py); a nominal is answered at once only if its tick has no
+  answer yet (at most one command per tick).  The shell asks for one decision per wake-up
+  (``defer``, ``decide``), after every link is drained.  In lockstep
   (``lockstep_wait`` > 0) a tick is answered once, by the nominal stamped for it, or after the
   wait from the held nominal, so that the loop stays deterministic.
 * **Failsafes**: nominal silent for ``QS_CMD_TMO`` s of vehicle time → a braking hold through the
@@ -39,6 +42,7 @@ from ..law.nominal import RateCommand, nominal_command
 from ..law.safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certify, estimation_margins
 from ..law.state import Model, VehicleState
 from ..law.thrust import thrust_command, thrust_force
+from .clock import VehicleClock
 
 VEHICLE, GROUND = "vehicle", "ground"
 BYPASS_SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
@@ -70,6 +74,10 @@ RATE_LOW_SHARE = 0.5
 RATE_MIN_HZ = 20.0
 RATE_ASK_PERIOD = 1.0        # s between re-requests while the rate is low
 REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
+# Real time: a command is certified on the estimate predicted to the vehicle time it will act at
+# (runtime/clock.py), at most MAX_LEAD past the newest telemetry (beyond that the estimate is too old
+# to predict from: the degradation watch's business).
+MAX_LEAD = 0.1
 
 
 def _int_bytes(v: float) -> float:
@@ -128,6 +136,13 @@ class CompanionCore:
         self.filter = SafetyFilter(profile, barriers, nominal_timeout=self.cfg.cmd_timeout)
         self.noise_scale = noise_scale
         self.estimator = StateEstimator(profile, noise_scale=noise_scale)
+        self.clock = VehicleClock()
+        # One decision per wake-up (the shell sets defer and calls decide() once it has drained every
+        # link): each telemetry sample feeds the estimator, then one certify on the newest estimate with
+        # the newest nominal.  Without defer (tests driving the core) each input is answered at once.
+        self.defer = False
+        self._decision_due = False
+        self._answered_tick: float | None = None   # the telemetry tick the last safe command answered
         self._newest_stamp: float | None = None   # the newest telemetry time_boot_ms (s)
         self.counters = CoreCounters()
         self.system_id = 1                    # learnt from the autopilot's HEARTBEAT
@@ -242,6 +257,7 @@ class CompanionCore:
             if self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
                                               (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
                 self._att_t = t
+                self.clock.observe(t, now)
                 self._last_tlm_wall = now
                 if self._pos_t != t:
                     self._unpaired += 1
@@ -251,6 +267,7 @@ class CompanionCore:
             t = msg.time_boot_ms / 1000.0
             if self.estimator.update_position(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)):
                 self._pos_t = t
+                self.clock.observe(t, now)
                 self._last_tlm_wall = now
                 if self._att_t == t:
                     self._unpaired = 0
@@ -263,6 +280,7 @@ class CompanionCore:
         sample, so the next pair of telemetry messages (one period) gives an estimate again."""
         old = self._newest_stamp
         self.estimator = StateEstimator(self.profile, noise_scale=self.noise_scale)
+        self.clock.reset()
         self._newest_stamp = t
         self._att_t = self._pos_t = self._last_tick_t = None
         self._pending_tick = None
@@ -367,12 +385,42 @@ class CompanionCore:
             # Lockstep: the pilot answers each tick; wait for that nominal before answering.
             self._pending_tick, self._pending_deadline = t, now + self.cfg.lockstep_wait
             return out
-        return out + self._answer_state(state, now)
+        return out + self._decide(now)
 
-    def _answer_state(self, state: VehicleState, now: float) -> list[Out]:
+    def _decide(self, now: float) -> list[Out]:
         self._pending_tick = None
+        if self.defer:
+            self._decision_due = True
+            return []
+        return self._answer(now)
+
+    def decide(self, now: float) -> list[Out]:
+        """The one decision of this wake-up, if an input since the last one asked for it (defer)."""
+        if not self._decision_due:
+            return []
+        self._decision_due = False
+        return self._answer(now)
+
+    def act_time(self, now: float) -> float:
+        """The vehicle time a command sent at wall time ``now`` acts at: the tick's own time in lockstep
+        (the plant waits for it), else the vehicle's clock now (runtime/clock.py), never before the
+        estimate nor more than MAX_LEAD past it."""
+        t = self.estimator.t
+        if self.cfg.lockstep_wait > 0:
+            return t
+        v = self.clock.vehicle_time(now)
+        return t if v is None else min(max(v, t), t + MAX_LEAD)
+
+    def _answer(self, now: float) -> list[Out]:
+        """Certify the newest nominal on the newest estimate, predicted (under the commands already
+        sent) to when this command will act."""
+        self._pending_tick = None
+        if self.hold == "telemetry" or not self.estimator.ready:
+            return []
         if self.rate_low is not None and self.rate_low < RATE_MIN_HZ:
             return []                        # too few ticks to keep the promise: the vehicle's failsafe holds
+        t_act = self.act_time(now)
+        state = self.estimator.state_at(t_act)
         res = self.filter.on_state(state)
         if res is None:                      # nominal stale: the commander is silent
             return self._commander_hold(state, now)
@@ -411,8 +459,9 @@ class CompanionCore:
         sp = AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=int(round(t * 1000)),
                                          target_system=self.system_id, target_component=COMP_AUTOPILOT)
         self.estimator.command_sent(thrust_force(thrust, R33, self.profile, self.angle_boost),
-                                    (safe.p, safe.q, safe.r))
+                                    (safe.p, safe.q, safe.r), t)
         self.counters.safe_sent += 1
+        self._answered_tick = self._last_tick_t
         out = [Out(VEHICLE, msg=sp.to_msg())]
         self._last_answer = list(out)
         # Reporting: intervention episodes and infeasibility (each said once per episode).
@@ -481,21 +530,19 @@ class CompanionCore:
         self._nominal_stamp = stamp
         self.engaged = True
         # The nominal's age is judged on the vehicle's clock: now = the newest telemetry time.
-        t_vehicle = self._last_tick_t if self._last_tick_t is not None else 0.0
-        res = self.filter.on_nominal(nominal, t_vehicle)
-        if res is None:
-            return []
+        self.filter.set_nominal(nominal, self._last_tick_t if self._last_tick_t is not None else 0.0)
         if self._pending_tick is not None and stamp < self._pending_tick:
             return []                          # lockstep: an older tick's nominal; keep waiting
-        self._pending_tick = None
-        out = []
-        if self.hold == "commander":
-            self.hold = None
-            out += self._say(mavlink.MAV_SEVERITY_NOTICE, "commander back: resuming")
-        if self.hold == "telemetry" or (self.rate_low is not None and self.rate_low < RATE_MIN_HZ):
-            return out
-        st = self.filter.state
-        return out + self._send_safe(*res, st.t, now)
+        if self.filter.state is None:
+            return []
+        if self.cfg.lockstep_wait <= 0 and self._answered_tick == self._last_tick_t and self.hold is None:
+            # At most one safe command per telemetry tick: this nominal is answered with the next tick.
+            # A second command within the tick (measured: real time, unified, noise-free) put the
+            # truth +6.4 mm / +9.2 mm/s outside, against +1.3 mm / +2.4 mm/s with one: each switch
+            # within a tick the rate loop has only half followed multiplies the error of the predicted
+            # rates (0.11 vs 0.006 rad/s RMS at the tick), and the torque the bridge asks for with them.
+            return []
+        return self._decide(now)
 
     def _on_param(self, msg, now: float) -> list[Out]:
         names = self.param_names()
@@ -585,7 +632,7 @@ class CompanionCore:
                 out.append(Out(GROUND, msg=mavlink.MAVLink_named_value_float_message(
                     ms, f"QS_h_{KIND_CODES[b.kind]}".encode(), float(b.h))))
         if self._pending_tick is not None and now >= self._pending_deadline:
-            out += self._answer_state(self.filter.state, now)
+            out += self._answer(now)
         if (self.engaged and self._last_tlm_wall is not None
                 and now - self._last_tlm_wall > self.cfg.tlm_timeout):
             out += self._blind_hold(now)

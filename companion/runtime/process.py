@@ -73,6 +73,7 @@ class CompanionProcess:
     def __init__(self, core: CompanionCore, vehicle: str, commander: str, gcs: list[str], *, log=print,
                  tlog: str | None = None, records: str | None = None):
         self.core = core
+        core.defer = True           # one decision per wake-up, after every link is drained (core.decide)
         # Every frame the companion receives or sends, both directions, as MAVProxy's .tlog does.
         self.tlog = TlogWriter(tlog) if tlog else None
         self.records = RecordLog(records) if records else None
@@ -115,6 +116,7 @@ class CompanionProcess:
                 if tlog:
                     tlog.write(r.raw)
                 self.dispatch(self.core.from_ground(r.msg, r.raw, now))
+        self.dispatch(self.core.decide(time.monotonic()))
         self.dispatch(self.core.tick(time.monotonic()))
         self._say_bad_input(now)
         for text in self.core.notes:                 # the operator reads what the GCS reads

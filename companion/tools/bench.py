@@ -117,7 +117,9 @@ def record_flight(steps: int, progress=None) -> Flight:
     scn = load_scenario(SCENARIO)
     profile = load_profile(scn.profile)
     v = sim.make_vehicle(scn, profile, noise=scn.noise, seed=scn.seed)
-    core = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
+    # Lockstep: each tick is answered by its own nominal (one command per tick, acting at the tick).
+    core = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(lockstep_wait=1.0),
+                         noise_scale=scn.noise)
     venc, penc = new_encoder(1, 1), new_encoder(*PILOT_IDS)
     parser = mavlink.MAVLink(None)
     F_max = profile.actuator.thrust_max
@@ -127,9 +129,9 @@ def record_flight(steps: int, progress=None) -> Flight:
     sent: list = []
     orig = core.estimator.command_sent
 
-    def spy(F, rates):
+    def spy(F, rates, t_act=None):
         sent.append((F, tuple(rates)))
-        orig(F, rates)
+        orig(F, rates, t_act)
     core.estimator.command_sent = spy
     for k in range(steps):
         t = v.t

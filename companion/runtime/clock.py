@@ -1,0 +1,76 @@
+"""The vehicle's clock as seen from the companion: when will a command sent now act?
+
+Decisions use the vehicle's timestamps (design.md §2), but a command acts on the vehicle some time
+after the telemetry it answers was stamped: the telemetry's trip up, the companion's work, the
+command's trip down.  Certifying on the estimate at the telemetry's stamp, as if the command acted
+there, is what lockstep does; in real time it left the truth outside a lateral set by 18–60 mm
+while the estimate said inside (README, "Real time").  So the companion predicts its estimate to
+the vehicle time its command will act at, and this class says what that time is.
+
+Each telemetry message gives a pair (vehicle stamp s, wall time of receipt w) with
+w = offset + s / rate + delay, delay ≥ 0 (transport, the vehicle's own scheduling).  The smallest
+w − s/rate over a window is the offset plus the smallest delay: the best estimate of the link's
+clock offset with the one-way delay folded in (as NTP's minimum filter; Mills, RFC 5905 §10).
+The rate is the vehicle clock's speed against the wall clock (1 for a vehicle or a bundled plant
+in real time, ≈ ×N for a SITL run with --speedup N), from the window's first and last minima.
+
+The window is short (0.5 s) because the offset does not stay put: a plant waiting for its first
+setpoint, a lockstep plant, a SITL whose clock stands still for 0.2–0.3 s (peers.md) all move it
+for good.  A 2 s window kept such an old minimum and predicted 36–99 ms ahead for two seconds
+(measured: the vehicle left the set and crashed).  A stall lowers the rate estimate for a while,
+so the prediction falls short (toward lockstep's "acts at the stamp"), never far ahead; only
+stamps newer than the newest count (a re-sent tick is no news of the clock).
+
+Pure: fed (stamp, wall) pairs; no clock of its own.  Block minima keep the cost O(1) per sample.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+BLOCK = 0.05          # s of wall time per block minimum
+WINDOW = 0.5          # s of wall time the minima are kept
+RATE_SPAN = 0.2       # s: the window must span this much before the rate is estimated from it
+
+
+@dataclass
+class VehicleClock:
+    rate: float = 1.0                                   # vehicle seconds per wall second
+    _blocks: list = field(default_factory=list)         # [(w, s)] of each block's minimum, oldest first
+    _offset: float | None = None
+    newest: float | None = None                         # the newest vehicle stamp seen (s)
+
+    def reset(self) -> None:
+        """The vehicle's clock restarted (a reboot): forget everything."""
+        self._blocks.clear()
+        self._offset = self.newest = None
+        self.rate = 1.0
+
+    def observe(self, stamp: float, wall: float) -> None:
+        """A telemetry message stamped ``stamp`` (vehicle s) received at ``wall`` (monotonic s)."""
+        if self.newest is not None and stamp <= self.newest:
+            return
+        self.newest = stamp
+        b = self._blocks
+        if b and wall - b[-1][2] < BLOCK:
+            w, s, start = b[-1]
+            if wall - stamp / self.rate < w - s / self.rate:
+                b[-1] = (wall, stamp, start)
+        else:
+            b.append((wall, stamp, wall))
+        while wall - b[0][0] > WINDOW:
+            b.pop(0)
+        if len(b) >= 2 and b[-1][0] - b[0][0] > RATE_SPAN:
+            r = (b[-1][1] - b[0][1]) / (b[-1][0] - b[0][0])
+            if r > 0.0:
+                self.rate = r
+        rate = self.rate
+        self._offset = min(w - s / rate for w, s, _ in b)
+
+    def vehicle_time(self, wall: float) -> float | None:
+        """The vehicle's time at wall time ``wall`` (None before the first sample)."""
+        if self._offset is None:
+            return None
+        return (wall - self._offset) * self.rate
+
+
+__all__ = ["VehicleClock"]
