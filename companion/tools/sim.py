@@ -85,8 +85,13 @@ def _sq_errors(est: VehicleState, truth: VehicleState) -> dict[str, float]:
 
 def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True, noise: float | None = None,
         estimator: str = "auto", duration: float | None = None, truth_path: str | Path | None = None,
-        seed: int | None = None, keep_records: bool = False, progress=None, est_k: float = EST_K_DEFAULT) -> SimResult:
-    """Fly ``scn`` in-process; the truth rows come back as columns (and to ``truth_path``)."""
+        seed: int | None = None, keep_records: bool = False, progress=None, est_k: float = EST_K_DEFAULT,
+        latency: float = 0.0, predict: bool = True) -> SimResult:
+    """Fly ``scn`` in-process; the truth rows come back as columns (and to ``truth_path``).
+
+    ``latency`` (s, whole physics steps): each command acts that long after the tick it answers, as in
+    real time; with ``predict`` the estimate is predicted to then (the companion's timing model),
+    without it the command is certified on the tick's estimate as if it acted at the tick."""
     profile = profile or load_profile(scn.profile)
     noise = scn.noise if noise is None else noise
     seed = scn.seed if seed is None else seed
@@ -104,6 +109,10 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
     cols = {k: [] for k in HEADER.split(",")}
     log = TruthLog(str(truth_path)) if truth_path else None
     n_ticks = int(round(duration * v.rate_hz))
+    lat_steps = int(round(latency * v.physics_hz))
+    if not 0 <= lat_steps < v.steps_per_tick:
+        raise ValueError(f"latency must be within 0 .. one telemetry period, got {latency}")
+    t_lat = lat_steps / v.physics_hz
     err_n = 0
     try:
         for k in range(n_ticks + 1):
@@ -132,7 +141,7 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
             else:
                 kf.update_position(t, m.position, m.velocity)
                 kf.update_attitude(t, m.euler, m.rates)
-                est = kf.state()
+                est = kf.state_at(t + t_lat) if predict else kf.state()
             if estimator != "truth":
                 for ch, e in _sq_errors(est, truth).items():
                     res.est_sq_err[ch] = res.est_sq_err.get(ch, 0.0) + e
@@ -153,11 +162,18 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
                     res.records.append(rec)
             thrust = profile.thrust_curve.to_normalized(cmd.F, profile.actuator.thrust_max)
             sp = AttitudeTarget.rates_thrust(cmd.p, cmd.q, cmd.r, thrust, time_boot_ms=v.time_ms)
-            v.autopilot.accept_setpoint(sp, t)
+            msg = None
+            for _ in range(lat_steps):                 # the command in flight: the old one acts meanwhile
+                _, msg = v.advance_step()
+            v.autopilot.accept_setpoint(sp, v.t)
             if kf:
                 kf.command_sent(profile.thrust_curve.to_newtons(thrust, profile.actuator.thrust_max),
-                                (cmd.p, cmd.q, cmd.r))
-            v.advance_tick()
+                                (cmd.p, cmd.q, cmd.r), t + t_lat)
+            ended = lat_steps == 0
+            while not ended:
+                ended, msg = v.advance_step()
+            if lat_steps == 0:
+                v.advance_tick()
             if progress and k % 250 == 0:
                 progress(k / n_ticks)
     except FloatingPointError as e:

@@ -1,0 +1,90 @@
+"""The companion's model of the vehicle's clock (companion/runtime/clock.py) and the in-process timing model
+(``sim.run(latency=...)``): when a command acts, and what predicting the estimate to then is worth."""
+from __future__ import annotations
+
+import random
+
+import pytest
+
+from companion.runtime.clock import WINDOW, VehicleClock
+from companion.tools import sim
+from mavlink_msgs.profile import load_profile
+from mavlink_msgs.scenario import load_scenario
+
+
+def feed(clock, rng, t0, w0, n, *, rate=1.0, period=0.004, delay=0.0003, jitter=0.002):
+    """n telemetry samples: stamped every ``period`` of vehicle time, received after delay + U(0, jitter)."""
+    for k in range(n):
+        s = t0 + k * period
+        clock.observe(s, w0 + (s - t0) / rate + delay + rng.uniform(0.0, jitter))
+    return t0 + n * period, w0 + n * period / rate
+
+
+def test_the_clock_finds_the_vehicle_time_through_jitter():
+    """Jitter only ever delays a sample, so the smallest delay in the window gives the offset: the vehicle
+    time predicted for 'now' is within the smallest delay of the truth, not the jitter's 2 ms."""
+    clock = VehicleClock()
+    rng = random.Random(1)
+    t_end, w_end = feed(clock, rng, 100.0, 5000.0, 500)
+    truth = t_end - 0.004 + 0.001          # 1 ms after the last sample's stamp time
+    got = clock.vehicle_time(w_end - 0.004 + 0.001)
+    assert abs(got - truth) < 0.0006, got - truth
+    assert abs(clock.rate - 1.0) < 2e-3
+
+
+def test_a_sitl_speed_up_is_followed():
+    clock = VehicleClock()
+    rng = random.Random(2)
+    t_end, w_end = feed(clock, rng, 0.0, 10.0, 1000, rate=5.0, period=0.0025)
+    assert abs(clock.rate - 5.0) < 0.05, clock.rate
+    w = w_end - 0.0025 / 5.0 + 0.002
+    assert abs(clock.vehicle_time(w) - (t_end - 0.0025 + 5 * 0.002)) < 0.005
+
+
+def test_a_clock_that_stood_still_is_forgotten_within_the_window_and_resent_ticks_are_no_news():
+    """A plant waiting for its first setpoint re-sends tick 0 for a second, then starts: measured with a
+    2 s window of minima, the prediction ran 36–99 ms ahead for two seconds and the vehicle crashed."""
+    clock = VehicleClock()
+    for k in range(5):                               # tick 0, re-sent every 0.2 s
+        clock.observe(0.0, 100.0 + 0.2 * k)
+    rng = random.Random(3)
+    t_end, w_end = feed(clock, rng, 0.004, 101.0, int(1.2 * WINDOW / 0.004) + 10, jitter=0.0005)
+    w = w_end - 0.004 + 0.001
+    assert abs(clock.vehicle_time(w) - (t_end - 0.004 + 0.001)) < 0.001
+    clock.reset()
+    assert clock.vehicle_time(w) is None
+
+
+def test_the_estimate_predicted_to_the_act_time_is_the_state_the_command_acts_on():
+    """Plant vehicle, noise-free, a new random rate command every tick that acts 3 ms after the tick (a
+    real-time loop's latency), the estimator told so: the estimate predicted to the act time matches the
+    truth there (what the command is certified on), the tick's estimate does not."""
+    from companion.law.estimator import StateEstimator
+    from mavlink_msgs.messages import AttitudeTarget
+    from plant import dynamics
+    from plant.vehicle import Vehicle
+
+    prof = load_profile("paper")
+    v = Vehicle(prof, dynamics.State(0.0, 0.0, -3.0, 0.5, 0.0, 0.0), physics_hz=1000.0, rate_hz=250.0,
+                noise_scale=0.0)
+    kf = StateEstimator(prof, noise_scale=0.0)
+    rng = random.Random(4)
+    err_pred, err_tick = [], []
+    for k in range(500):
+        t, m = v.t, v.sensors.measure(v.state)
+        kf.update_position(t, m.position, m.velocity)
+        kf.update_attitude(t, m.euler, m.rates)
+        tick, pred = kf.state(), kf.state_at(t + 0.003)
+        for _ in range(3):                           # the command in flight; the old one acts meanwhile
+            v.advance_step()
+        if k > 50:
+            s = v.state
+            err_pred.append(max(abs(pred.omega[i] - s.rates[i]) for i in range(3)))
+            err_tick.append(max(abs(tick.omega[i] - s.rates[i]) for i in range(3)))
+        rates = (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.3, 0.3))
+        thrust = 0.27 + rng.uniform(-0.02, 0.02)
+        v.autopilot.accept_setpoint(AttitudeTarget.rates_thrust(*rates, thrust, time_boot_ms=v.time_ms), v.t)
+        kf.command_sent(prof.thrust_curve.to_newtons(thrust, prof.actuator.thrust_max), rates, t + 0.003)
+        v.advance_step()                             # to the next tick
+    assert max(err_pred) < 2e-3, max(err_pred)
+    assert sorted(err_tick)[len(err_tick) // 2] > 10 * sorted(err_pred)[len(err_pred) // 2]
