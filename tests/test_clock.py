@@ -88,3 +88,45 @@ def test_the_estimate_predicted_to_the_act_time_is_the_state_the_command_acts_on
         v.advance_step()                             # to the next tick
     assert max(err_pred) < 2e-3, max(err_pred)
     assert sorted(err_tick)[len(err_tick) // 2] > 10 * sorted(err_pred)[len(err_pred) // 2]
+
+
+def test_an_uncertain_act_time_is_in_the_covariance_not_in_the_error():
+    """Plant vehicle with telemetry noise, a command every tick whose rates change like a noisy filter's
+    (±0.15 rad/s a tick), acting 1–3 ms after the tick on the plant's 1 ms physics grid, while the estimator
+    is told a time up to ±0.5 ms off (the clock's error).  Taken as exact, that error left the velocity
+    estimate several times worse (measured in real time: 18 against 1.5 mm/s RMS); with act_sigma each switch
+    widens the rates' covariance by Kω·ΔΩ·σ and the estimate stays close to lockstep's."""
+    from companion.law.estimator import StateEstimator
+    from mavlink_msgs.messages import AttitudeTarget
+    from plant import dynamics
+    from plant.vehicle import Vehicle
+
+    prof = load_profile("paper")
+
+    def vel_rms(act_sigma: float) -> float:
+        v = Vehicle(prof, dynamics.State(0.0, 0.0, -30.0), physics_hz=1000.0, rate_hz=250.0, seed=7)
+        kf = StateEstimator(prof, act_sigma=act_sigma)
+        rng = random.Random(5)
+        sq, rates = [], [0.0, 0.0, 0.0]
+        for k in range(1500):
+            t, m = v.t, v.sensors.measure(v.state)
+            kf.update_position(t, m.position, m.velocity)
+            kf.update_attitude(t, m.euler, m.rates)
+            if k > 250:
+                est, s = kf.state(), v.state
+                sq.append(sum((a - b) ** 2 for a, b in zip(est.vel, (s.vx, s.vy, s.vz))))
+            lag = rng.choice((1, 2, 3))
+            for _ in range(lag):
+                v.advance_step()
+            # A level hover dithered like a filter's output on noisy estimates (attitude held near level).
+            ang = m.euler
+            rates = [-2.0 * ang[0] + rng.gauss(0, 0.15), -2.0 * ang[1] + rng.gauss(0, 0.15), rng.gauss(0, 0.05)]
+            v.autopilot.accept_setpoint(AttitudeTarget.rates_thrust(*rates, 0.2725, time_boot_ms=v.time_ms), v.t)
+            kf.command_sent(prof.thrust_curve.to_newtons(0.2725, prof.actuator.thrust_max), rates,
+                            v.t + rng.uniform(-5e-4, 5e-4))
+            for _ in range(4 - lag):
+                v.advance_step()
+        return (sum(sq) / len(sq)) ** 0.5
+
+    exact, widened = vel_rms(0.0), vel_rms(5e-4)
+    assert widened < 0.6 * exact, (widened, exact)

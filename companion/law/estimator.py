@@ -127,8 +127,15 @@ class EstimatorCounters:
 class StateEstimator:
     """An EKF over [r, η, ṙ, Ω] (+ disturbances) fed with telemetry and the commands actually sent."""
 
-    def __init__(self, profile: Profile, noise_scale: float = 1.0):
+    def __init__(self, profile: Profile, noise_scale: float = 1.0, act_sigma: float = 0.0):
         self.profile = profile
+        # 1-σ of when a command really starts to act (s; 0 in lockstep, where it acts at the tick).  In real
+        # time the autopilot picks a setpoint up at its next rate-loop cycle after it arrives, so the time is
+        # known to a cycle at best.  Each switch then leaves a rate error Kω·ΔΩ·δt that the model cannot
+        # know; taken as exact, a 0.5–1 ms error on commands that change 0.16 rad/s a tick made the rate
+        # estimate 3 mrad/s and the velocity 18 mm/s wrong (RMS; 1.5 mm/s with the plant's own act times:
+        # a replay of one real-time flight's tlog).  So each switch adds that error's covariance to P.
+        self.act_sigma = float(act_sigma)
         self.m = profile.frame.mass
         self.g = profile.frame.gravity
         self.kw = tuple(float(k) for k in profile.rate_gain)
@@ -183,7 +190,7 @@ class StateEstimator:
         self._flush()      # measurements so far were taken under the previous command
         cmd = (float(F), (float(rates[0]), float(rates[1]), float(rates[2])))
         if t_act is None or self.t is None or t_act <= self.t:
-            self.F_cmd, self.rates_cmd = cmd
+            self._switch(cmd)
             self._queue.clear()
             return
         t_act = round(t_act / ACT_QUANTUM) * ACT_QUANTUM    # few distinct sub-steps: Q stays cached
@@ -340,12 +347,22 @@ class StateEstimator:
         """Predict from self.t to t, switching the input where a command in flight takes effect."""
         q = self._queue
         while q and q[0][0] <= t:
-            t_act, (F, rates) = q.pop(0)
+            t_act, cmd = q.pop(0)
             self._predict(t_act - self.t)
             self.t = max(self.t, t_act)
-            self.F_cmd, self.rates_cmd = F, rates
+            self._switch(cmd)
         self._predict(t - self.t)
         self.t = t
+
+    def _switch(self, cmd) -> None:
+        """The input changes to ``cmd`` = (F, rates) now; with an uncertain switch time (act_sigma) the
+        rates' covariance grows by that of Kω·ΔΩ·δt (one δt for all axes: rank one)."""
+        if self.act_sigma > 0.0 and self.t is not None:
+            old = self.rates_cmd
+            g = np.array([k * (n - o) for k, n, o in zip(self.kw, cmd[1], old)])
+            if g.any():
+                self.kf.P[OMG, OMG] += (self.act_sigma ** 2) * np.outer(g, g)
+        self.F_cmd, self.rates_cmd = cmd
 
     def _predict(self, dt: float) -> None:
         if dt <= 0.0:

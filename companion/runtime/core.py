@@ -78,6 +78,10 @@ REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a
 # (runtime/clock.py), at most MAX_LEAD past the newest telemetry (beyond that the estimate is too old
 # to predict from: the degradation watch's business).
 MAX_LEAD = 0.1
+# Real time: when a command really starts to act is known to about an autopilot rate-loop cycle (the
+# bundled plant's 1 ms physics step; the clock's own error is 0–1 ms, 10th–90th percentile): the
+# estimator's input switch time is uncertain by this 1-σ (estimator.act_sigma; 0 in lockstep).
+ACT_SIGMA = 5e-4
 
 
 def _int_bytes(v: float) -> float:
@@ -135,7 +139,7 @@ class CompanionCore:
         self.model = Model.from_profile(profile)
         self.filter = SafetyFilter(profile, barriers, nominal_timeout=self.cfg.cmd_timeout)
         self.noise_scale = noise_scale
-        self.estimator = StateEstimator(profile, noise_scale=noise_scale)
+        self.estimator = self._new_estimator()
         self.clock = VehicleClock()
         # One decision per wake-up (the shell sets defer and calls decide() once it has drained every
         # link): each telemetry sample feeds the estimator, then one certify on the newest estimate with
@@ -184,6 +188,10 @@ class CompanionCore:
         self._last_answer: list[Out] = []
         self.last_record: FilterRecord | None = None
         self.new_records: list[tuple] = []   # (record, hold, state) for the shell to log; drained by it
+
+    def _new_estimator(self) -> StateEstimator:
+        return StateEstimator(self.profile, noise_scale=self.noise_scale,
+                              act_sigma=0.0 if self.cfg.lockstep_wait > 0 else ACT_SIGMA)
 
     # -- params -------------------------------------------------------------------------------
     def param_names(self) -> list[str]:
@@ -279,7 +287,7 @@ class CompanionCore:
         sample as out of order (measured: 8.4 s blind, then +1 m in altitude).  Start it afresh from this
         sample, so the next pair of telemetry messages (one period) gives an estimate again."""
         old = self._newest_stamp
-        self.estimator = StateEstimator(self.profile, noise_scale=self.noise_scale)
+        self.estimator = self._new_estimator()
         self.clock.reset()
         self._newest_stamp = t
         self._att_t = self._pos_t = self._last_tick_t = None
