@@ -228,18 +228,21 @@ def draw_path3d(scn, profile, cols, path: Path) -> None:
 
 
 def _estimate_rms(truth, records) -> dict | None:
-    """Kalman estimate vs truth, next to raw telemetry noise (from the profile: the plant's σ)."""
+    """Kalman estimate vs truth, next to raw telemetry noise (from the profile: the plant's σ).  In real
+    time a record is the estimate predicted to when its command acts, between two truth rows: the truth
+    is interpolated there (linear over one tick)."""
     if not records or not records.get("t") or not truth:
         return None
-    index = {round(t, 6): i for i, t in enumerate(truth["t"])}
-    sq = {"position": [], "velocity": []}
-    for j, t in enumerate(records["t"]):
-        i = index.get(round(float(t), 6))
-        if i is None:
-            continue
-        for ch, keys in (("position", ("x", "y", "z")), ("velocity", ("vx", "vy", "vz"))):
-            sq[ch].append(sum((float(records["est_" + k][j]) - truth[k][i]) ** 2 for k in keys))
-    return {ch: math.sqrt(sum(v) / len(v)) if v else math.nan for ch, v in sq.items()}
+    import numpy as np
+    tt = np.asarray(truth["t"], dtype=float)
+    tr = np.asarray(records["t"], dtype=float)
+    keep = (tr >= tt[0]) & (tr <= tt[-1])
+    out = {}
+    for ch, keys in (("position", ("x", "y", "z")), ("velocity", ("vx", "vy", "vz"))):
+        sq = sum((np.asarray(records["est_" + k], dtype=float)[keep] - np.interp(tr[keep], tt, truth[k])) ** 2
+                 for k in keys)
+        out[ch] = float(np.sqrt(np.mean(sq))) if sq.size else math.nan
+    return out
 
 
 def summarize_run(run: Path) -> dict:
