@@ -194,7 +194,7 @@ def cmd_demo(args) -> int:
 
     try:
         demo.demo(_scenarios(args.scenario or ["all"]), Path(args.out), noise=not args.no_noise,
-                  realtime=args.realtime, quiet=args.quiet)
+                  realtime=args.realtime, quiet=args.quiet, rate_hz=args.rate_hz, seed=args.seed)
     except demo.DemoError as e:
         print(f"\nsafety-companion demo: {e}", file=sys.stderr)
         return 1
@@ -333,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--scenario", action="append", help="experiment(s) to fly (default: all four of the paper)")
     d.add_argument("--no-noise", action="store_true", help="noise-free telemetry")
     d.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
+    d.add_argument("--rate-hz", type=_rate, metavar="HZ", help="the plant's telemetry rate (default 250)")
+    d.add_argument("--seed", type=int, help="the plant's noise seed (default: the scenario's)")
     d.add_argument("--quiet", action="store_true", help="no progress")
     d.set_defaults(func=cmd_demo)
 

@@ -5,6 +5,13 @@ torques.  The vehicle profile's rate-loop model ``τ = I·Kω·(Ω_cmd − Ω) +
 request to the torque it will produce at the current Ω, and — being affine in Ω_cmd with an
 invertible diagonal gain — maps the safe torque back to the one rate request that produces it.
 Thrust crosses MAVLink normalised (0..1); the profile's thrust curve maps it to newtons.
+
+Sampled data: a rate request is held over the control period T while Ω follows it, so the torque it
+makes decays over the hold, τ(t) = τ0·aʲ per rate-loop cycle j (a = 1 − Kω/f_loop).  The torque the
+QP chooses is taken as the hold's *average*, c·τ0 with c = (1 − aⁿ)/(n (1 − a)), n = T·f_loop cycles
+(0.970 at 250 Hz, 0.915 at 100 Hz for Kω = 20): the same bridge with the gain Kω·c
+(:func:`hold_gains`).  Measured under the adversarial property test's pilot at 250 Hz (12 flights):
+the worst lateral-velocity h −2.6e-2 with the instantaneous torque, −1.5e-2 with the average.
 """
 from __future__ import annotations
 
@@ -12,6 +19,22 @@ from mavlink_msgs.messages import MAX_BODY_RATE
 
 from .qp import LinearConstraint
 from .state import Vec3
+
+
+RATE_LOOP_HZ = 1000.0      # the autopilot's rate-loop rate (plant: its physics rate; PX4: ~1 kHz)
+
+
+def hold_gains(gain: Vec3, hold: float, loop_hz: float = RATE_LOOP_HZ) -> Vec3:
+    """Kω·c per axis: the rate-loop gain that maps a rate request to its torque averaged over a hold of
+    ``hold`` s (0: the torque at the instant, the paper's bridge)."""
+    n = hold * loop_hz
+    if n <= 1.0:
+        return tuple(gain)
+    out = []
+    for k in gain:
+        a = 1.0 - k / loop_hz
+        out.append(k * (1.0 - a ** n) / (n * (1.0 - a)) if 0.0 < a < 1.0 else k)
+    return tuple(out)
 
 
 def gyroscopic(omega: Vec3, inertia: Vec3) -> Vec3:

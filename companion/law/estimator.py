@@ -92,6 +92,7 @@ from scipy.linalg.lapack import dposv   # scipy: filterpy's own dependency
 from mavlink_msgs.attitude import euler_to_rotmat, wrap_pi
 from mavlink_msgs.profile import Profile
 
+from .bridge import RATE_LOOP_HZ
 from .state import VehicleState
 
 N = 18
@@ -103,7 +104,6 @@ ANG_ACCEL_NOISE = 1e-5    # rad/s² /√Hz, on Ω̇ (rate-loop mismatch, torque 
 DIST_ACCEL_NOISE = 1e-5  # m/s³ /√Hz, random walk of d (wind changes)
 DIST_ANG_NOISE = 1e-5     # rad/s³ /√Hz, random walk of δ
 KINEMATIC_NOISE = 1e-4     # on the pure integrators r, η (rounding; their models are exact)
-RATE_LOOP_HZ = 1000.0      # the autopilot's rate-loop rate (plant: physics rate; PX4: ~1 kHz)
 MAX_STEP = 0.01            # s, longest prediction sub-step
 ACT_QUANTUM = 5e-4         # s: a command's act time is rounded to this (the plant's rate loop runs at 1 kHz)
 REINIT_GAP = 0.5           # s, a longer silence re-initialises the filter

@@ -21,6 +21,7 @@ until the next one arrives, dropped as stale after a bound, design §5) and coun
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -31,7 +32,7 @@ from . import qp
 from .actuation import torque_input_constraints
 from .qp import thrust_input_constraints
 from .barriers import barrier_constraint
-from .bridge import rate_limit_constraints, rates_to_torques, torques_to_rates
+from .bridge import hold_gains, rate_limit_constraints, rates_to_torques, torques_to_rates
 from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
 from .nominal import RateCommand
 from .state import Model, VehicleState
@@ -94,18 +95,39 @@ def _tightened(b, margins):
                          c.poles, c.enabled)
 
 
+def _turned(state: VehicleState, dt: float) -> VehicleState:
+    """The state with its attitude turned by the body rates for dt (R·exp([Ω]× dt), Rodrigues)."""
+    p, q, r = state.omega
+    th = math.sqrt(p * p + q * q + r * r) * dt
+    if th < 1e-12:
+        return state
+    kx, ky, kz = p * dt / th, q * dt / th, r * dt / th
+    s, c = math.sin(th), 1.0 - math.cos(th)
+    E = ((1 - c * (ky * ky + kz * kz), -s * kz + c * kx * ky, s * ky + c * kx * kz),
+         (s * kz + c * kx * ky, 1 - c * (kx * kx + kz * kz), -s * kx + c * ky * kz),
+         (-s * ky + c * kx * kz, s * kx + c * ky * kz, 1 - c * (kx * kx + ky * ky)))
+    R = state.R
+    Rn = tuple(tuple(sum(R[i][k] * E[k][j] for k in range(3)) for j in range(3)) for i in range(3))
+    return VehicleState(state.t, state.pos, state.vel, Rn, state.omega)
+
+
 def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, profile: Profile,
-            model: Model, backend: str = "exact", margins: dict | None = None) -> tuple[RateCommand, FilterRecord]:
+            model: Model, backend: str = "exact", margins: dict | None = None,
+            hold: float = 0.0) -> tuple[RateCommand, FilterRecord]:
     """The safe command for ``nominal`` at ``state``, and what the filter did.
 
-    ``margins`` (see :func:`estimation_margins`) enforce each barrier that much inside its limits."""
+    ``margins`` (see :func:`estimation_margins`) enforce each barrier that much inside its limits;
+    ``hold`` (s) is how long the command will be held: torques are its average over the hold
+    (:func:`companion.law.bridge.hold_gains`; 0: at the instant)."""
     t0 = time.perf_counter()
     F_max = profile.actuator.thrust_max
     F_nom = min(max(nominal.F, 0.0), F_max)
 
-    # 1. Thrust QP (eq:u1-qp-control).
+    # 1. Thrust QP (eq:u1-qp-control).  The thrust is held over the hold while the vehicle turns, so its
+    # vertical part F·R33 is taken at the hold's middle (the attitude turned by Ω·T/2): first order in T.
     alt = barriers.active(ALTITUDE_KINDS)
-    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model) for b in alt]
+    s_alt = _turned(state, 0.5 * hold) if hold > 0.0 and alt else state
+    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, s_alt, model) for b in alt]
     cons = thrust_input_constraints(F_max) + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(alt, alt_c)]
     res_F = qp.solve_projection((F_nom,), cons, backend=backend)
@@ -114,19 +136,25 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
 
     # 2. Torque QP (eq:u2-qp-control) with F = F*.
     rates_nom = (nominal.p, nominal.q, nominal.r)
-    tau_nom = rates_to_torques(rates_nom, state.omega, model.inertia, profile.rate_gain)
+    gain = hold_gains(profile.rate_gain, hold)
+    tau_nom = rates_to_torques(rates_nom, state.omega, model.inertia, gain)
     lat = barriers.active(LATERAL_KINDS)
-    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model, F=F_star) for b in lat]
+    s_lat = _turned(state, 0.5 * hold) if hold > 0.0 and lat else state
+    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, s_lat, model, F=F_star) for b in lat]
     in_cons, tau_z = torque_input_constraints(profile, F_star, tau_nom[2])
+    if gain != tuple(profile.rate_gain):
+        # The actuators bound the torque at the hold's start, τ0 = M / c, not its average M.
+        cx, cy = gain[0] / profile.rate_gain[0], gain[1] / profile.rate_gain[1]
+        in_cons = [qp.LinearConstraint((c.a[0] / cx, c.a[1] / cy), c.b, c.priority, c.name) for c in in_cons]
     # The rate requests the safe torques map to must be ones the vehicle accepts: constraints, not a clip.
-    in_cons = list(in_cons) + rate_limit_constraints(state.omega, model.inertia, profile.rate_gain)
+    in_cons = list(in_cons) + rate_limit_constraints(state.omega, model.inertia, gain)
     cons_M = in_cons + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(lat, lat_c)]
     res_M = qp.solve_projection((tau_nom[0], tau_nom[1]), cons_M, backend=backend)
     M = res_M.u
     n_in_M = len(in_cons)
 
-    rates = torques_to_rates((M[0], M[1], tau_z), state.omega, model.inertia, profile.rate_gain)
+    rates = torques_to_rates((M[0], M[1], tau_z), state.omega, model.inertia, gain)
     # Yaw passes (design §3) unless the rotor set forced τz down (then the rate that produces it).
     r_safe = nominal.r if tau_z == tau_nom[2] else rates[2]
     safe = RateCommand(F_star, rates[0], rates[1], r_safe)
@@ -168,6 +196,7 @@ class SafetyFilter:
     backend: str = "exact"
     model: Model = None
     margins: dict = field(default_factory=dict)   # estimation margins, set by the caller each step
+    hold: float = 0.0                   # s each command is held (the telemetry period), set by the caller
     counters: FilterCounters = field(default_factory=FilterCounters)
     _nominal: RateCommand | None = None
     _nominal_t: float = float("-inf")
@@ -207,7 +236,7 @@ class SafetyFilter:
 
     def _step(self) -> tuple[RateCommand, FilterRecord]:
         safe, rec = certify(self._state, self._nominal, self.barriers, self.profile, self.model, self.backend,
-                            self.margins)
+                            self.margins, self.hold)
         c = self.counters
         c.steps += 1
         c.intervened += rec.intervened

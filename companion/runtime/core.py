@@ -146,6 +146,7 @@ class CompanionCore:
         # the newest nominal.  Without defer (tests driving the core) each input is answered at once.
         self.defer = False
         self._decision_due = False
+        self._tick_gaps: list[float] = []           # vehicle-time gaps between the last ticks
         self._answered_tick: float | None = None   # the telemetry tick the last safe command answered
         self._newest_stamp: float | None = None   # the newest telemetry time_boot_ms (s)
         self.counters = CoreCounters()
@@ -373,6 +374,13 @@ class CompanionCore:
         if t == self._last_tick_t:
             # The same tick again (a lockstep plant re-sends it when our answer was lost).
             return list(self._last_answer) if self._pending_tick is None else []
+        if self._last_tick_t is not None and 0.0 < t - self._last_tick_t < 0.1:
+            # The hold of each command is the telemetry period: the median of the last 16 (vehicle time).
+            gaps = self._tick_gaps
+            gaps.append(t - self._last_tick_t)
+            if len(gaps) > 16:
+                gaps.pop(0)
+            self.filter.hold = sorted(gaps)[len(gaps) // 2]
         self._last_tick_t = t
         self._tick_walls.append(now)
         out = []
@@ -455,7 +463,8 @@ class CompanionCore:
         # same barriers as any other command (the hold must stay inside the set too).
         nom = nominal_command(state, pos, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), yaw, self.profile.control,
                               self.model, self.profile.actuator.thrust_max)
-        safe, rec = certify(state, nom, self.barriers, self.profile, self.model, margins=self.filter.margins)
+        safe, rec = certify(state, nom, self.barriers, self.profile, self.model, margins=self.filter.margins,
+                            hold=self.filter.hold)
         self.counters.holds += 1
         return out + self._send_safe(safe, rec, state.t, now)
 

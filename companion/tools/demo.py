@@ -101,12 +101,13 @@ class Children:
 
 def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool = False,
                    progress=None, companion: bool = True, duration: float | None = None,
-                   timeout: float | None = None) -> Path:
+                   timeout: float | None = None, rate_hz: float | None = None, seed: int | None = None) -> Path:
     """Fly one experiment through plant + companion + pilot; the run directory.
 
     ``companion=False`` flies the pilot straight at the plant (the same flight, unguarded);
     ``timeout``: wall seconds before the flight is stopped as making no progress (default: from
-    its duration)."""
+    its duration); ``rate_hz``: the plant's telemetry rate (default 250); ``seed``: its noise seed
+    (default the scenario's)."""
     scn = load_scenario(name)
     run = out / scn.name
     run.mkdir(parents=True, exist_ok=True)
@@ -127,6 +128,10 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
            "--scenario", scen, "--clock", "vehicle", "--quiet"]
     if duration is not None:
         fly += ["--duration", f"{duration:g}"]
+    if rate_hz is not None:
+        plant += ["--rate-hz", f"{rate_hz:g}"]
+    if seed is not None:
+        plant += ["--seed", str(seed)]
     if not realtime:
         plant.append("--lockstep")
         comp += ["--lockstep-wait", str(LOCKSTEP_WAIT)]
@@ -174,7 +179,8 @@ def _builtin_text(name: str) -> str:
     return resources.files("mavlink_msgs").joinpath("scenarios").joinpath(name + ".toml").read_text()
 
 
-def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = False, quiet: bool = False) -> list[dict]:
+def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = False, quiet: bool = False,
+         rate_hz: float | None = None, seed: int | None = None) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
 
@@ -189,7 +195,7 @@ def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = Fa
             # A bar on a terminal; whole lines (not carriage-return frames) in a log.
             bar = Progress(scn.duration, f"  {scn.name}", "s simulated", every=0.25)
         try:
-            run = fly_experiment(name, out, noise=noise, realtime=realtime,
+            run = fly_experiment(name, out, noise=noise, realtime=realtime, rate_hz=rate_hz, seed=seed,
                                  progress=(lambda _n, t, _total: bar.update(t)) if bar else None)
         finally:
             if bar:

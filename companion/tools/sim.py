@@ -153,7 +153,7 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
                                   profile.actuator.thrust_max)
             if filtered:
                 margins = estimation_margins(*kf.std(), est_k) if kf else {}
-                cmd, rec = certify(est, cmd, barriers, profile, model, margins=margins)
+                cmd, rec = certify(est, cmd, barriers, profile, model, margins=margins, hold=1.0 / v.rate_hz)
                 res.steps += 1
                 res.intervened += rec.intervened
                 res.infeasible += rec.infeasible
