@@ -121,3 +121,31 @@ def test_one_decision_per_wake_up_when_deferred():
     cmds = safe_cmds(core.decide(now))
     assert len(cmds) == 1 and cmds[0].body_pitch_rate > 0.1
     assert core.decide(now) == []                            # nothing new: no second decision
+
+
+def test_commands_the_vehicle_is_not_following_are_not_the_estimators_input():
+    """Beside PX4 SITL the companion streams safe setpoints before OFFBOARD (PX4 needs the stream), and PX4
+    ignores them: taken as the known input they put the estimate 2–6 m above the vehicle sitting on the
+    ground, and every flight flipped at the switch.  Until the HEARTBEAT says armed + OFFBOARD the input is
+    unknown; after it, the commands are the input again."""
+    def disturbance_after_full_thrust(custom_mode: int) -> float:
+        core = CompanionCore(PROFILE, BarrierSet(PROFILE, ()), CoreConfig())
+        feed(core, mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                                     129, custom_mode, 4, 3), 0.0)
+        now = 0.0
+        for k in range(250):                       # 1 s: the vehicle at rest at z = -3, full thrust asked
+            now += 0.004
+            tick(core, 1000 + 4 * k, 0.0, now)
+            enc = new_encoder(245, 190)
+            raw = mavlink.MAVLink_set_attitude_target_message(1000 + 4 * k, 1, 1, 128, [0, 0, 0, 0], 0, 0, 0,
+                                                              1.0).pack(enc)
+            for m in PARSER.parse_buffer(raw) or []:
+                core.from_ground(m, raw, now)
+        return core.estimator.disturbance[0][2]     # the external vertical acceleration it believes in
+
+    posctl = disturbance_after_full_thrust(3 << 16)
+    offboard = disturbance_after_full_thrust(6 << 16)
+    # Taken as the input, 36 N against the 9.8 N hover at rest is explained as a 26 m/s² disturbance, which
+    # then stays when OFFBOARD engages; not taken, nothing is.
+    assert abs(posctl) < 0.5, posctl
+    assert offboard > 10.0, offboard

@@ -104,6 +104,12 @@ ANG_ACCEL_NOISE = 1e-5    # rad/s² /√Hz, on Ω̇ (rate-loop mismatch, torque 
 DIST_ACCEL_NOISE = 1e-5  # m/s³ /√Hz, random walk of d (wind changes)
 DIST_ANG_NOISE = 1e-5     # rad/s³ /√Hz, random walk of δ
 KINEMATIC_NOISE = 1e-4     # on the pure integrators r, η (rounding; their models are exact)
+# While the vehicle is not following our commands (not yet in OFFBOARD, disarmed, on the ground under its own
+# controller) the input is unknown: rates held, thrust balancing gravity, and the draft's process noise, as
+# if nothing were known.  Taking the commands sent as the input then (measured beside PX4 SITL: PX4 ignored
+# them until OFFBOARD) put the estimate 2–6 m above the vehicle at the switch, and every flight flipped.
+UNKNOWN_ACCEL_NOISE = 2.0       # m/s² /√Hz
+UNKNOWN_ANG_ACCEL_NOISE = 8.0   # rad/s² /√Hz
 MAX_STEP = 0.01            # s, longest prediction sub-step
 ACT_QUANTUM = 5e-4         # s: a command's act time is rounded to this (the plant's rate loop runs at 1 kHz)
 REINIT_GAP = 0.5           # s, a longer silence re-initialises the filter
@@ -154,6 +160,10 @@ class StateEstimator:
             self._sel[k] = (rows, rows[:, None] * N + rows, r, np.diag(r))
         self._Qc = np.diag([KINEMATIC_NOISE ** 2] * 6 + [ACCEL_NOISE ** 2] * 3 + [ANG_ACCEL_NOISE ** 2] * 3
                            + [DIST_ACCEL_NOISE ** 2] * 3 + [DIST_ANG_NOISE ** 2] * 3)
+        self._Qc_unknown = self._Qc.copy()
+        self._Qc_unknown[VEL, VEL] = np.eye(3) * UNKNOWN_ACCEL_NOISE ** 2
+        self._Qc_unknown[OMG, OMG] = np.eye(3) * UNKNOWN_ANG_ACCEL_NOISE ** 2
+        self.input_known = True        # the commands sent act (see input_unknown)
         self._A = np.zeros((N, N))
         self._A[POS, VEL] = np.eye(3)
         self._A[VEL, DAC] = np.eye(3)
@@ -189,6 +199,9 @@ class StateEstimator:
         "Real time")."""
         self._flush()      # measurements so far were taken under the previous command
         cmd = (float(F), (float(rates[0]), float(rates[1]), float(rates[2])))
+        if not self.input_known:
+            self.input_known = True
+            t_act = None               # from now on: there was no known command to switch from
         if t_act is None or self.t is None or t_act <= self.t:
             self._switch(cmd)
             self._queue.clear()
@@ -197,6 +210,13 @@ class StateEstimator:
         while self._queue and self._queue[-1][0] >= t_act:  # a later command supersedes
             self._queue.pop()
         self._queue.append((t_act, cmd))
+
+    def input_unknown(self) -> None:
+        """The vehicle is not following our commands (until the next command_sent): predict with the rates
+        held, thrust balancing gravity and large process noise."""
+        self._flush()
+        self.input_known = False
+        self._queue.clear()
 
     def update_position(self, t: float, pos, vel) -> bool:
         """LOCAL_POSITION_NED at vehicle time t (s): accepted (True) or counted and ignored."""
@@ -380,13 +400,15 @@ class StateEstimator:
           attitude-independent part of the Jacobian (level hover: W = I, no tilt coupling) — the
           tilt terms change Q by O(h²) of what is already small;
         * per axis of the discrete rate loop (see _predict_step): aⁿ and (1 + a)/2·(1 − aⁿ)/(n (1 − a))."""
-        c = self._h_cache.get(h)
+        key = (h, self.input_known)
+        c = self._h_cache.get(key)
         if c is None:
             if len(self._h_cache) >= _H_CACHE_MAX:
                 self._h_cache.clear()
             A0 = self._A0
-            AQ = A0 @ self._Qc
-            Q = self._Qc * h + (AQ + AQ.T) * (0.5 * h * h) + (AQ @ A0.T) * (h ** 3 / 3.0)
+            Qc = self._Qc if self.input_known else self._Qc_unknown
+            AQ = A0 @ Qc
+            Q = Qc * h + (AQ + AQ.T) * (0.5 * h * h) + (AQ @ A0.T) * (h ** 3 / 3.0)
             hr = 1.0 / RATE_LOOP_HZ
             nr = h / hr
             rate = []
@@ -394,7 +416,7 @@ class StateEstimator:
                 a = 1.0 - kw * hr
                 an = a ** nr
                 rate.append((an, 0.5 * (1.0 + a) * (1.0 - an) / (nr * (1.0 - a))))
-            c = self._h_cache[h] = (Q, *rate)
+            c = self._h_cache[key] = (Q, *rate)
         return c
 
     def _predict_step(self, h: float) -> None:
@@ -406,11 +428,14 @@ class StateEstimator:
         phi, th, psi = x[3], x[4], x[5]
         k_m = self.F_cmd / self.m
         Q, (an0, c0), (an1, c1), (an2, c2) = self._step_constants(h)
+        known = self.input_known
+        if not known:                  # unknown input: rates held, vertical thrust balancing gravity
+            k_m = (self.g + x[14]) / max(math.cos(phi) * math.cos(th), 0.5)
         # Rates in closed form for the autopilot's discrete rate loop (period hr, torque held over
         # each period): Ω_{j+1} − Ωt = (1 − Kω hr)(Ω_j − Ωt), Ωt = Ω_cmd + δ/Kω; Ω is linear within
         # a period, so the step's mean rate is Ωt + (Ω₀ − Ωt)·(1 + a)/2·(1 − aⁿ)/(n (1 − a)).
         kw0, kw1, kw2 = self.kw
-        rc0, rc1, rc2 = self.rates_cmd
+        rc0, rc1, rc2 = self.rates_cmd if known else (x[9] - x[15] / kw0, x[10] - x[16] / kw1, x[11] - x[17] / kw2)
         tg0, tg1, tg2 = rc0 + x[15] / kw0, rc1 + x[16] / kw1, rc2 + x[17] / kw2
         p0, q0, r0 = x[9], x[10], x[11]
         d0, d1, d2 = p0 - tg0, q0 - tg1, r0 - tg2

@@ -169,6 +169,7 @@ class CompanionCore:
         self._rate_since: float | None = None  # wall time the rate has been counted from
         self._angle_boost = True                # ArduPilot's ATC_ANGLE_BOOST, as its PARAM_VALUE said
         self.engaged = False                  # a commander has sent nominals: we command the vehicle
+        self.following = False                # the vehicle's HEARTBEAT says it follows our commands
         self.hold: str | None = None          # None | "commander" | "telemetry"
         self._hold_ref: tuple | None = None   # (position, yaw) held by the braking hold
         self._att_t = self._pos_t = None      # stamps of the newest ATTITUDE / LOCAL_POSITION_NED
@@ -245,6 +246,7 @@ class CompanionCore:
         mtype = msg.get_type()
         if mtype == "HEARTBEAT" and msg.get_srcComponent() == COMP_AUTOPILOT:
             self.system_id = msg.get_srcSystem()
+            self._on_vehicle_mode(msg)
             if msg.autopilot != self.autopilot:
                 self.autopilot = msg.autopilot
                 out += self._on_dialect(now)
@@ -282,6 +284,17 @@ class CompanionCore:
                     self._unpaired = 0
                     out += self._on_tick(t, now)
         return out
+
+    def _on_vehicle_mode(self, hb) -> None:
+        """Is the vehicle following our commands?  Armed and in PX4's OFFBOARD (main mode 6) or ArduPilot's
+        GUIDED (4); other autopilots: assumed.  Until then the estimator takes the input as unknown."""
+        armed = bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        if hb.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+            self.following = armed and (hb.custom_mode >> 16) & 0xFF == 6
+        elif hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            self.following = armed and hb.custom_mode == 4
+        else:
+            self.following = True
 
     def _on_time_reset(self, t: float) -> list[Out]:
         """The vehicle's clock went back (a reboot, a SITL restart): the estimator would reject every
@@ -475,8 +488,11 @@ class CompanionCore:
         thrust = thrust_command(safe.F, R33, self.profile, self.angle_boost)
         sp = AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=int(round(t * 1000)),
                                          target_system=self.system_id, target_component=COMP_AUTOPILOT)
-        self.estimator.command_sent(thrust_force(thrust, R33, self.profile, self.angle_boost),
-                                    (safe.p, safe.q, safe.r), t)
+        if self.following:
+            self.estimator.command_sent(thrust_force(thrust, R33, self.profile, self.angle_boost),
+                                        (safe.p, safe.q, safe.r), t)
+        else:
+            self.estimator.input_unknown()     # sent (PX4 needs the stream before OFFBOARD) but not acting
         self.counters.safe_sent += 1
         self._answered_tick = self._last_tick_t
         out = [Out(VEHICLE, msg=sp.to_msg())]
