@@ -760,3 +760,26 @@ def test_core_verdict_ground_before_takeoff_and_a_landing_reference_are_not_cras
     v, p = Vehicle(), Pilot(land, load_profile("paper"), clock="vehicle")
     fly_ticks(p, v, [(ms, {"z": -3.0 if ms < 500 else 0.0}) for ms in range(0, 1004, 4)])   # asked to be there
     assert p.exit_code == 0 and p.unsafe == []
+
+
+def test_core_ardupilot_guided_lost_before_arming_is_set_again_and_a_refusal_is_retried():
+    """Measured beside ArduCopter SITL ×1/×2: GUIDED accepted and shown after "ArduPilot Ready", then the mode
+    went back to STABILIZE ~0.2 s later (before arming); fly armed in STABILIZE and gave up at the first
+    "Mode change to Guided failed: requires position".  Now the lost mode sends it back to GUIDED before arming,
+    and a refused GUIDED is asked again a second later (within the budget) instead of failing."""
+    v, p = Vehicle(), make()
+    ms, now, _ = ap_to_guided(v, p)
+    drive(p, [v.ack(176, mavlink.MAV_RESULT_ACCEPTED)], now)
+    out = drive(p, [ap_heartbeat(v, mode=GUIDED)], now + 0.1)
+    assert sent(out) == ["COMMAND_LONG"] and out[-1].command == 400          # arming asked
+    out = drive(p, [ap_heartbeat(v, mode=STABILIZE)], now + 0.3)             # the reset, before the arm ACK
+    assert p.phase == pilot_mod.AP_MODE
+    out = drive(p, [v.ack(400, mavlink.MAV_RESULT_FAILED)] + v.tick(ms + 4, z=0.0), now + 0.4)
+    assert any(m.get_type() == "COMMAND_LONG" and m.command == 176 for m in out), types(out)   # GUIDED again
+    out = drive(p, [v.ack(176, mavlink.MAV_RESULT_FAILED)], now + 0.5)        # "requires position"
+    assert p.phase == pilot_mod.AP_MODE, p.failed
+    out = drive(p, v.tick(ms + 8, z=0.0), now + 1.6)                           # asked again a second later
+    assert any(m.get_type() == "COMMAND_LONG" and m.command == 176 for m in out), types(out)
+    drive(p, [v.ack(176, mavlink.MAV_RESULT_ACCEPTED)], now + 1.7)
+    out = drive(p, [ap_heartbeat(v, mode=GUIDED)], now + 1.8)
+    assert sent(out) == ["COMMAND_LONG"] and out[-1].command == 400          # and on to arming, in GUIDED

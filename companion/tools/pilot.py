@@ -86,6 +86,7 @@ PARAM_TRIES = 3
 MODE_CONFIRM_S = 3.0                       # wall: a HEARTBEAT must show the mode within this
 PRESTREAM_S = 1.0                          # vehicle s of setpoint stream before DO_SET_MODE
 PROGRESS_S = 2.0                           # vehicle s between progress lines
+MODE_RETRY_S = 30.0                        # wall s of GUIDED retries while ArduCopter refuses it (no position yet)
 READY_GRACE_S = 5.0                        # wall s after ArduPilot's first HEARTBEAT without "ArduPilot Ready"
                                            # before a STANDBY/ACTIVE HEARTBEAT counts as ready (SITL boots in 1–3 s)
 MODE_TRIES = 3                             # DO_SET_MODE re-sends when a HEARTBEAT shows the mode was reset
@@ -678,6 +679,13 @@ class Pilot:
             if res is None:
                 return
             self.mode_result, self._cmd = (res if res >= 0 else None), None
+            if res != ACCEPTED and now < self._start + max(self.arm_timeout, MODE_RETRY_S):
+                # "Mode change to Guided failed: requires position" until ArduCopter's EKF has one (measured
+                # beside SITL ×1/×2 after a mode reset at boot): keep asking, once a second, within the budget.
+                self._command("mode", mavlink.MAV_CMD_DO_SET_MODE, float(CUSTOM_FLAG), float(ARDUCOPTER_MODE_GUIDED))
+                self._cmd.next_at = now + 1.0
+                self._cmd.tries = 1
+                return
             if res != ACCEPTED:
                 self._fail((f"GUIDED refused: DO_SET_MODE COMMAND_ACK {result_name(res)}" if res >= 0
                             else f"GUIDED: no COMMAND_ACK for DO_SET_MODE after {ARM_TRIES} tries") + self._said())
@@ -697,6 +705,13 @@ class Pilot:
             elif self._to_takeoff():                 # re-set after arming: armed already
                 return
         if self.phase == AP_ARM:
+            if self.heartbeats > self._confirm_after and not self.mode_shown and not self.base_mode & ARMED_FLAG:
+                # The mode went back (measured: ArduCopter ×1/×2 resets GUIDED to STABILIZE ~0.2 s after
+                # "ArduPilot Ready"; armed in STABILIZE, GUIDED is then refused for want of a position).
+                self._note("info", f"mode reset to {copter_mode_name(self.custom_mode)} before arming: GUIDED again")
+                self._cmd = None
+                self.phase = AP_MODE
+                return
             if self._cmd is None:
                 self._command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
             res = self._run_command(now, out)
