@@ -32,7 +32,8 @@ class Received:
 class LinkStats:
     datagrams: int = 0
     messages: int = 0
-    bad_data: int = 0        # CRC errors, garbage, unknown message ids
+    bad_data: int = 0        # CRC errors, garbage, undecodable frames
+    unknown: int = 0         # well-framed messages of ids outside the dialect (PX4 sends EVENT, CURRENT_MODE, ...)
     truncated: int = 0       # a datagram that ended inside a frame
     send_errors: int = 0
     rejections: list[str] = field(default_factory=list)   # newest reasons, for reporting
@@ -150,11 +151,16 @@ class Link:
             self.stats.reject(f"undecodable frame from {addr}: {e}")
             _reset_parser(self.parser)
         for m in msgs:
-            if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN_"):
-                # pymavlink hands unknown ids back as UNKNOWN_<id> *without* a CRC check.
+            if m.get_type().startswith("UNKNOWN_"):
+                # pymavlink hands unknown ids back as UNKNOWN_<id> *without* a CRC check: not forwarded (they
+                # cannot be checked), but counted apart from corruption (PX4 SITL: ~3.6/s of EVENT (410),
+                # LINK_NODE_STATUS (8), TIME_ESTIMATE_TO_TARGET (380), CURRENT_MODE (436), ...).
+                self.stats.unknown += 1
+                self.stats.reject(f"unknown message id {m.get_type()[8:]} from {addr} (not in the dialect)")
+                continue
+            if m.get_type() == "BAD_DATA":
                 self.stats.bad_data += 1
-                reason = getattr(m, "reason", None) or f"unknown message id {m.get_type()[8:]}"
-                self.stats.reject(f"bad data from {addr}: {reason}")
+                self.stats.reject(f"bad data from {addr}: {getattr(m, 'reason', None) or 'bad frame'}")
                 continue
             self.stats.messages += 1
             out.append(Received(m, bytes(m.get_msgbuf()), addr))

@@ -102,8 +102,9 @@ class Counters:
     def summary(self, links) -> str:
         bad = sum(l.stats.bad_data for l in links)
         trunc = sum(l.stats.truncated for l in links)
+        unk = sum(l.stats.unknown for l in links)
         unh = sum(self.unhandled.values())
-        return (f"bad frames {bad}, truncated {trunc}, rejected setpoints {self.rejected_setpoints}, "
+        return (f"bad frames {bad}, truncated {trunc}, unknown ids {unk}, rejected setpoints {self.rejected_setpoints}, "
                 f"rejected commands {self.rejected_commands}, for other ids {self.foreign}, "
                 f"stale {self.stale_setpoints}, lockstep timeouts {self.lockstep_timeouts}, "
                 f"unhandled msgs {unh}, handler errors {self.handler_errors}, "
@@ -169,7 +170,7 @@ class Node:
     def _bad_input_key(self) -> tuple:
         c = self.counters
         return (sum(l.stats.bad_data for l in self.links), sum(l.stats.truncated for l in self.links),
-                c.rejected_setpoints, c.rejected_commands, c.foreign, c.stale_setpoints, c.lockstep_timeouts,
+                sum(l.stats.unknown for l in self.links), c.rejected_setpoints, c.rejected_commands, c.foreign, c.stale_setpoints, c.lockstep_timeouts,
                 c.handler_errors)
 
     # -- telemetry -----------------------------------------------------------------------
@@ -200,7 +201,7 @@ class Node:
             return heartbeat(mavlink.MAV_TYPE_QUADROTOR, ap.dialect.autopilot, ap.base_mode, ap.heartbeat_mode, status)
         if mid == MSG_SYS_STATUS:
             c = self.counters
-            bad = sum(l.stats.bad_data + l.stats.truncated for l in self.links)
+            bad = sum(l.stats.bad_data + l.stats.truncated + l.stats.unknown for l in self.links)
             sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                        | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION)
             # errors_comm: bad frames; errors_count1: rejected setpoints; errors_count2: other-id messages.

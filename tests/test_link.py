@@ -199,14 +199,14 @@ def test_corrupted_payload_byte_fails_crc(server, client):
     assert server.recv() == [] and server.stats.bad_data == 1
 
 
-def test_unknown_message_id_is_bad_data_not_forwarded_unchecked(server, client):
+def test_unknown_message_id_is_counted_apart_and_not_forwarded_unchecked(server, client):
     # pymavlink returns UNKNOWN_<id> for ids outside the dialect *before* any CRC check.
     frame = bytearray(client.encode(hb()))
     frame[7:10] = bytes([0x56, 0x34, 0x12])
     client.send_bytes(bytes(frame))
     settle(server)
     assert server.recv() == []
-    assert server.stats.bad_data == 1 and server.stats.messages == 0
+    assert server.stats.unknown == 1 and server.stats.bad_data == 0 and server.stats.messages == 0
     assert any("unknown message id" in r for r in server.stats.rejections)
 
 

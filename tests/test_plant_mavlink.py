@@ -371,7 +371,8 @@ def test_fuzz_ten_thousand_malformed_datagrams_while_flying(tmp_path, client):
         assert counts["rejected setpoints"] >= 3 * per_kind        # nan, range, mask
         assert counts["for other ids"] >= 2 * per_kind             # foreign setpoint and disarm
         assert counts["rejected commands"] >= per_kind             # NaN arm
-        assert counts["bad frames"] + counts["truncated"] >= 3 * per_kind   # truncated, crc, unknown (+ random)
+        assert counts["bad frames"] + counts["truncated"] + counts["unknown ids"] >= 3 * per_kind   # truncated, crc, unknown (+ random)
+        assert counts["unknown ids"] >= per_kind
         assert sum(counts.values()) >= len(datagrams)
         assert counts["handler errors"] == 0                       # all of it handled by design, no luck
         # The truth stayed sane: it hovered where it started, level, never disarmed.

@@ -83,7 +83,7 @@ class CompanionProcess:
         self.encoder = self.vehicle.encoder        # one sequence for all our own messages
         self.log = log
         self._next_report = 0.0
-        self._bad_said = {"bad_data": 0, "truncated": 0}
+        self._bad_said = {"bad_data": 0, "truncated": 0, "unknown": 0}
         self._next_bad_say = 0.0
         self.running = True
 
@@ -141,11 +141,13 @@ class CompanionProcess:
             self._bad_said = b
             self._next_bad_say = now + STATUSTEXT_MIN_GAP
             self.dispatch(self.core._say(mavlink.MAV_SEVERITY_WARNING,
-                                         f"input: bad data {b['bad_data']}, truncated {b['truncated']}"))
+                                         f"input: bad data {b['bad_data']}, truncated {b['truncated']}, "
+                                         f"unknown ids {b['unknown']}"))
 
     def bad_input(self) -> dict[str, int]:
         links = [self.vehicle, *self.ground]
-        return {"bad_data": sum(l.stats.bad_data for l in links), "truncated": sum(l.stats.truncated for l in links)}
+        return {"bad_data": sum(l.stats.bad_data for l in links), "truncated": sum(l.stats.truncated for l in links),
+                "unknown": sum(l.stats.unknown for l in links)}
 
     def report(self) -> None:
         c = self.core.counters
@@ -153,7 +155,7 @@ class CompanionProcess:
         self.log(f"[companion] safe sent {c.safe_sent}, nominal {c.nominal}, intervened {c.intervened}, "
                  f"infeasible {c.infeasible}, holds {c.holds}/{c.blind_holds} blind, refused: bypass "
                  f"{c.refused_bypass} setpoint {c.refused_setpoint} target {c.wrong_target}, "
-                 f"bad data {b['bad_data']} truncated {b['truncated']}", file=sys.stderr)
+                 f"bad data {b['bad_data']} truncated {b['truncated']} unknown ids {b['unknown']}", file=sys.stderr)
 
     def run(self) -> None:
         try:
