@@ -149,3 +149,30 @@ def test_commands_the_vehicle_is_not_following_are_not_the_estimators_input():
     # then stays when OFFBOARD engages; not taken, nothing is.
     assert abs(posctl) < 0.5, posctl
     assert offboard > 10.0, offboard
+
+
+def test_telemetry_later_than_the_loop_covers_brakes_to_a_hold_and_resumes():
+    """Jitter of 0–60 ms on the telemetry (a 50 ms-jitter link): the delay's 95th percentile passes 30 ms within
+    the first second, the companion says so and answers with the braking hold through the barriers; back to
+    clean timing, it resumes after 2 s of small delays.  5 ms of jitter never triggers it."""
+    import random as _random
+    rng = _random.Random(3)
+
+    def fly(jitter: float, seconds: float, core, k0: int, w0: float):
+        said, holds0 = [], core.counters.holds
+        for k in range(int(seconds * 250)):
+            ms = 1000 + 4 * (k0 + k)
+            now = w0 + 0.004 * k + rng.uniform(0.0, jitter)
+            said += texts(tick(core, ms, 0.0, now))
+            said += texts(nominal(core, ms, now + 0.0005))
+        return said, core.counters.holds - holds0, k0 + int(seconds * 250), w0 + seconds
+
+    core = _engaged_core(defer=False)
+    said, holds, k, w = fly(0.005, 2.0, core, 0, 0.0)
+    assert holds == 0 and not any("late" in t for t in said), said
+    said, holds, k, w = fly(0.060, 2.0, core, k, w)
+    assert any("telemetry late: delay p95" in t for t in said), said
+    assert holds > 200 and core.hold == "timing" and core.counters.timing_holds == 1
+    said, holds, k, w = fly(0.002, 4.0, core, k, w)
+    assert any("telemetry timing back" in t for t in said), said
+    assert core.hold is None

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 BLOCK = 0.05          # s of wall time per block minimum
 WINDOW = 0.5          # s of wall time the minima are kept
 RATE_SPAN = 0.2       # s: the window must span this much before the rate is estimated from it
+DELAY_WINDOW = 1.0    # s of wall time the delays are kept for delay_p95
 
 
 @dataclass
@@ -38,10 +39,12 @@ class VehicleClock:
     _blocks: list = field(default_factory=list)         # [(w, s)] of each block's minimum, oldest first
     _offset: float | None = None
     newest: float | None = None                         # the newest vehicle stamp seen (s)
+    _delays: list = field(default_factory=list)         # [(wall, delay beyond the smallest)] over DELAY_WINDOW
 
     def reset(self) -> None:
         """The vehicle's clock restarted (a reboot): forget everything."""
         self._blocks.clear()
+        self._delays.clear()
         self._offset = self.newest = None
         self.rate = 1.0
 
@@ -65,6 +68,18 @@ class VehicleClock:
                 self.rate = r
         rate = self.rate
         self._offset = min(w - s / rate for w, s, _ in b)
+        dl = self._delays
+        dl.append((wall, max(0.0, wall - stamp / rate - self._offset)))
+        while wall - dl[0][0] > DELAY_WINDOW:
+            dl.pop(0)
+
+    def delay_p95(self) -> float:
+        """The 95th percentile, over the last DELAY_WINDOW s, of each sample's delay beyond the smallest one
+        (jitter and added delay: what the prediction has to cover); 0 before there are 20 samples."""
+        if len(self._delays) < 20:
+            return 0.0
+        d = sorted(x for _, x in self._delays)
+        return d[int(0.95 * (len(d) - 1))]
 
     def vehicle_time(self, wall: float) -> float | None:
         """The vehicle's time at wall time ``wall`` (None before the first sample)."""

@@ -82,6 +82,12 @@ MAX_LEAD = 0.1
 # bundled plant's 1 ms physics step; the clock's own error is 0–1 ms, 10th–90th percentile): the
 # estimator's input switch time is uncertain by this 1-σ (estimator.act_sigma; 0 in lockstep).
 ACT_SIGMA = 5e-4
+# Timing it cannot cover: when telemetry arrives late by more than DELAY_HOLD (95th percentile over 1 s of
+# each sample's delay beyond the smallest, runtime/clock.py), the estimate is several ticks old and the
+# commander's nominal was made on older data still: the companion brakes to a hold through the barriers
+# and says so, and resumes once the delay has stayed below half of it for TIMING_RESUME s.
+DELAY_HOLD = 0.03
+TIMING_RESUME = 2.0
 
 
 def _int_bytes(v: float) -> float:
@@ -118,6 +124,7 @@ class CoreCounters:
     intervened: int = 0
     param_lists_ignored: int = 0  # PARAM_REQUEST_LISTs within PARAM_LIST_GAP of the last answered one
     time_resets: int = 0         # the vehicle's clock went back (a reboot): estimator restarted
+    timing_holds: int = 0        # episodes of telemetry later than the loop covers (braking hold)
 
 
 @dataclass
@@ -170,7 +177,8 @@ class CompanionCore:
         self._angle_boost = True                # ArduPilot's ATC_ANGLE_BOOST, as its PARAM_VALUE said
         self.engaged = False                  # a commander has sent nominals: we command the vehicle
         self.following = False                # the vehicle's HEARTBEAT says it follows our commands
-        self.hold: str | None = None          # None | "commander" | "telemetry"
+        self._timing_ok_since: float | None = None
+        self.hold: str | None = None          # None | "commander" | "timing" | "telemetry"
         self._hold_ref: tuple | None = None   # (position, yaw) held by the braking hold
         self._att_t = self._pos_t = None      # stamps of the newest ATTITUDE / LOCAL_POSITION_NED
         self._unpaired = 0                    # telemetry streams at different stamps: step on ATTITUDE
@@ -453,20 +461,48 @@ class CompanionCore:
         res = self.filter.on_state(state)
         if res is None:                      # nominal stale: the commander is silent
             return self._commander_hold(state, now)
-        out = []
+        out = self._watch_timing(now)
+        if self.hold == "timing":
+            return out + self._commander_hold(state, now, why="timing")
         if self.hold == "commander":
             self.hold = None
             out += self._say(mavlink.MAV_SEVERITY_NOTICE, "commander back: resuming")
         return out + self._send_safe(*res, state.t, now)
 
-    def _commander_hold(self, state: VehicleState, now: float) -> list[Out]:
+    def _watch_timing(self, now: float) -> list[Out]:
+        if self.cfg.lockstep_wait > 0:
+            return []
+        p95 = self.clock.delay_p95()
+        if p95 > DELAY_HOLD:
+            self._timing_ok_since = None
+            if self.hold != "timing":
+                self.hold = "timing"
+                self._hold_ref = None
+                self.counters.timing_holds += 1
+                return self._say(mavlink.MAV_SEVERITY_CRITICAL, f"telemetry late: delay p95 {p95 * 1000:.0f} ms > "
+                                 f"{DELAY_HOLD * 1000:.0f} ms, more than the loop covers: braking hold")
+            return []
+        if self.hold == "timing":
+            if p95 > 0.5 * DELAY_HOLD:
+                self._timing_ok_since = None
+            elif self._timing_ok_since is None:
+                self._timing_ok_since = now
+            elif now - self._timing_ok_since >= TIMING_RESUME:
+                self.hold = None
+                return self._say(mavlink.MAV_SEVERITY_NOTICE,
+                                 f"telemetry timing back (delay p95 {p95 * 1000:.0f} ms): resuming")
+        return []
+
+    def _commander_hold(self, state: VehicleState, now: float, why: str = "commander") -> list[Out]:
         out = []
-        if self.hold != "commander":
-            self.hold = "commander"
+        if self._hold_ref is None or self.hold not in ("commander", "timing"):
             R = state.R
             self._hold_ref = (state.pos, math.atan2(R[1][0], R[0][0]))
-            out += self._say(mavlink.MAV_SEVERITY_WARNING,
-                             f"commander silent > {self.cfg.cmd_timeout:g} s: braking hold")
+        if self.hold != why:
+            self.hold = why
+            if why == "commander":
+                out += self._say(mavlink.MAV_SEVERITY_WARNING,
+                                 f"commander silent > {self.cfg.cmd_timeout:g} s: braking hold")
         # Brake first, then hold where the vehicle stopped (ArduCopter's BRAKE does the same): while
         # it is still moving the hold point follows it, so the cascade only damps the velocity.
         if math.sqrt(sum(v * v for v in state.vel)) > HOLD_LATCH_SPEED:
