@@ -130,3 +130,21 @@ def test_an_uncertain_act_time_is_in_the_covariance_not_in_the_error():
 
     exact, widened = vel_rms(0.0), vel_rms(5e-4)
     assert widened < 0.6 * exact, (widened, exact)
+
+
+def test_late_reordered_samples_count_as_delay_but_a_resent_tick_does_not():
+    """With 50 ms of jitter most telemetry arrives out of order; those late samples are the delay the loop has
+    to cover (counting only the newest stamps saw none: measured, no hold and +876 mm).  A lockstep plant's
+    re-send of the newest tick is not a delay."""
+    clock = VehicleClock()
+    for k in range(200):
+        clock.observe(0.004 * k, 10.0 + 0.004 * k)            # clean
+    assert clock.delay_p95() < 1e-6
+    for k in range(50):
+        clock.observe(0.8, 10.8 + 0.2 * k)                   # the newest tick re-sent for 10 s
+    assert clock.delay_p95() < 1e-6
+    c2, rng = VehicleClock(), random.Random(9)
+    arrivals = sorted((0.004 * k + rng.uniform(0, 0.05), 0.004 * k) for k in range(500))
+    for w, s in arrivals:                                     # 50 ms jitter: delivered in arrival order
+        c2.observe(s, 50.0 + w)
+    assert 0.04 < c2.delay_p95() < 0.05, c2.delay_p95()

@@ -19,7 +19,10 @@ setpoint, a lockstep plant, a SITL whose clock stands still for 0.2–0.3 s (pee
 for good.  A 2 s window kept such an old minimum and predicted 36–99 ms ahead for two seconds
 (measured: the vehicle left the set and crashed).  A stall lowers the rate estimate for a while,
 so the prediction falls short (toward lockstep's "acts at the stamp"), never far ahead; only
-stamps newer than the newest count (a re-sent tick is no news of the clock).
+stamps newer than the newest count (a re-sent tick is no news of the clock).  Every sample's delay
+beyond the smallest is kept for a second (``delay_p95``), reordered ones too (they are the late ones:
+with 50 ms of jitter 80 % of the telemetry arrived out of order, and counting only the newest stamps
+saw no delay at all); an exact re-send of the newest is not counted.
 
 Pure: fed (stamp, wall) pairs; no clock of its own.  Block minima keep the cost O(1) per sample.
 """
@@ -51,6 +54,8 @@ class VehicleClock:
     def observe(self, stamp: float, wall: float) -> None:
         """A telemetry message stamped ``stamp`` (vehicle s) received at ``wall`` (monotonic s)."""
         if self.newest is not None and stamp <= self.newest:
+            if stamp < self.newest and self._offset is not None:
+                self._note_delay(wall, stamp)    # reordered or late: no news of the clock, but of the link
             return
         self.newest = stamp
         b = self._blocks
@@ -68,8 +73,11 @@ class VehicleClock:
                 self.rate = r
         rate = self.rate
         self._offset = min(w - s / rate for w, s, _ in b)
+        self._note_delay(wall, stamp)
+
+    def _note_delay(self, wall: float, stamp: float) -> None:
         dl = self._delays
-        dl.append((wall, max(0.0, wall - stamp / rate - self._offset)))
+        dl.append((wall, max(0.0, wall - stamp / self.rate - self._offset)))
         while wall - dl[0][0] > DELAY_WINDOW:
             dl.pop(0)
 
