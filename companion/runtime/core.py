@@ -85,9 +85,10 @@ ACT_SIGMA = 5e-4
 # Timing it cannot cover: when telemetry arrives late by more than DELAY_HOLD (95th percentile over 1 s of
 # each sample's delay beyond the smallest, runtime/clock.py), the estimate is several ticks old and the
 # commander's nominal was made on older data still: the companion brakes to a hold through the barriers
-# and says so, and resumes once the delay has stayed below half of it for TIMING_RESUME s.
+# and says so, and resumes once the delay has stayed below DELAY_RESUME for TIMING_RESUME s.
 DELAY_HOLD = 0.03
 TIMING_RESUME = 2.0
+DELAY_RESUME = 0.8 * DELAY_HOLD
 
 
 def _int_bytes(v: float) -> float:
@@ -271,12 +272,12 @@ class CompanionCore:
             if self._newest_stamp is not None and t < self._newest_stamp - REBOOT_BACKSTEP:
                 out += self._on_time_reset(t)
             self._newest_stamp = t if self._newest_stamp is None else max(self._newest_stamp, t)
+            self.clock.observe(t, now)       # at receipt: the link's timing, late (reordered) samples too
         if mtype == "ATTITUDE":
             t = msg.time_boot_ms / 1000.0
             if self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
                                               (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
                 self._att_t = t
-                self.clock.observe(t, now)
                 self._last_tlm_wall = now
                 if self._pos_t != t:
                     self._unpaired += 1
@@ -286,7 +287,6 @@ class CompanionCore:
             t = msg.time_boot_ms / 1000.0
             if self.estimator.update_position(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)):
                 self._pos_t = t
-                self.clock.observe(t, now)
                 self._last_tlm_wall = now
                 if self._att_t == t:
                     self._unpaired = 0
@@ -483,7 +483,7 @@ class CompanionCore:
                                  f"{DELAY_HOLD * 1000:.0f} ms, more than the loop covers: braking hold")
             return []
         if self.hold == "timing":
-            if p95 > 0.5 * DELAY_HOLD:
+            if p95 > DELAY_RESUME:
                 self._timing_ok_since = None
             elif self._timing_ok_since is None:
                 self._timing_ok_since = now
