@@ -783,3 +783,16 @@ def test_core_ardupilot_guided_lost_before_arming_is_set_again_and_a_refusal_is_
     drive(p, [v.ack(176, mavlink.MAV_RESULT_ACCEPTED)], now + 1.7)
     out = drive(p, [ap_heartbeat(v, mode=GUIDED)], now + 1.8)
     assert sent(out) == ["COMMAND_LONG"] and out[-1].command == 400          # and on to arming, in GUIDED
+
+
+def test_core_ardupilot_guided_acked_but_not_shown_is_asked_again():
+    """Measured beside ArduCopter SITL ×2: the GUIDED HEARTBEAT came in the same batch as the ACK (not counted),
+    and 0.08 s later the mode was STABILIZE for good.  fly waited 3 s and failed; now it asks again."""
+    v, p = Vehicle(), make()
+    ms, now, _ = ap_to_guided(v, p)
+    drive(p, [v.ack(176, mavlink.MAV_RESULT_ACCEPTED)], now)
+    out = []
+    for k in range(1, 5):                                    # STABILIZE, once a second, past MODE_CONFIRM_S
+        out += drive(p, [ap_heartbeat(v, mode=STABILIZE)] + v.tick(ms + 1000 * k, z=0.0), now + k)
+    assert p.phase in (pilot_mod.AP_MODE, pilot_mod.AP_MODE_CONFIRM) and p.failed is None, p.failed
+    assert sum(1 for m in out if m.get_type() == "COMMAND_LONG" and m.command == 176) >= 1, types(out)

@@ -694,6 +694,13 @@ class Pilot:
             self.phase = AP_MODE_CONFIRM
         if self.phase == AP_MODE_CONFIRM:
             if self.heartbeats <= self._confirm_after or not self.mode_shown:
+                if self._confirm_expired(now) and now < self._start + max(self.arm_timeout, MODE_RETRY_S):
+                    # Measured beside ArduCopter SITL ×2: GUIDED ACKed and shown in the same batch as the ACK
+                    # (so not counted), then reset to STABILIZE 0.08 s later: ask again.
+                    self._note("info", f"GUIDED not shown within {MODE_CONFIRM_S:g} s (custom_mode {self.custom_mode}: "
+                               f"{copter_mode_name(self.custom_mode)}): GUIDED again")
+                    self.phase = AP_MODE
+                    return
                 if self._confirm_expired(now):
                     self._fail(f"DO_SET_MODE GUIDED was ACCEPTED but no HEARTBEAT within {MODE_CONFIRM_S:g} s showed "
                                f"it (last custom_mode {self.custom_mode}: {copter_mode_name(self.custom_mode)})"
