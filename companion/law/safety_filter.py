@@ -184,7 +184,7 @@ class FilterCounters:
 
 @dataclass
 class SafetyFilter:
-    """Holds the newest nominal and answers each state (and each nominal) with a safe command.
+    """Holds the newest nominal and answers each state with a safe command.
 
     Sans-I/O: callers feed timestamps of the vehicle's clock (design §2); nothing here reads a
     clock to decide anything (``solve_time`` is only measured).
@@ -206,11 +206,6 @@ class SafetyFilter:
     def __post_init__(self):
         if self.model is None:
             self.model = Model.from_profile(self.profile)
-
-    def on_nominal(self, cmd: RateCommand, t: float) -> tuple[RateCommand, FilterRecord] | None:
-        """A new nominal (the newest wins); answered at once on the newest state, if any."""
-        self.set_nominal(cmd, t)
-        return self._step() if self._state is not None else None
 
     def set_nominal(self, cmd: RateCommand, t: float) -> None:
         """A new nominal (the newest wins), to be answered on the next state."""

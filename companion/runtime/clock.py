@@ -34,6 +34,7 @@ BLOCK = 0.05          # s of wall time per block minimum
 WINDOW = 0.5          # s of wall time the minima are kept
 RATE_SPAN = 0.2       # s: the window must span this much before the rate is estimated from it
 DELAY_WINDOW = 1.0    # s of wall time the delays are kept for delay_p95
+DELAY_EVERY = 0.05    # s of arrivals between recomputations of delay_p95
 
 
 @dataclass
@@ -43,11 +44,13 @@ class VehicleClock:
     _offset: float | None = None
     newest: float | None = None                         # the newest vehicle stamp seen (s)
     _delays: list = field(default_factory=list)         # [(wall, delay beyond the smallest)] over DELAY_WINDOW
+    _p95: tuple | None = None                           # (wall of the newest delay it saw, value): a cache
 
     def reset(self) -> None:
         """The vehicle's clock restarted (a reboot): forget everything."""
         self._blocks.clear()
         self._delays.clear()
+        self._p95 = None
         self._offset = self.newest = None
         self.rate = 1.0
 
@@ -84,10 +87,14 @@ class VehicleClock:
     def delay_p95(self) -> float:
         """The 95th percentile, over the last DELAY_WINDOW s, of each sample's delay beyond the smallest one
         (jitter and added delay: what the prediction has to cover); 0 before there are 20 samples."""
-        if len(self._delays) < 20:
+        dl = self._delays
+        if len(dl) < 20:
             return 0.0
-        d = sorted(x for _, x in self._delays)
-        return d[int(0.95 * (len(d) - 1))]
+        # Sorting a second of samples costs ~30 µs: once per DELAY_EVERY of arrivals, not per decision.
+        if self._p95 is None or dl[-1][0] - self._p95[0] >= DELAY_EVERY:
+            d = sorted(x for _, x in dl)
+            self._p95 = (dl[-1][0], d[int(0.95 * (len(d) - 1))])
+        return self._p95[1]
 
     def vehicle_time(self, wall: float) -> float | None:
         """The vehicle's time at wall time ``wall`` (None before the first sample)."""

@@ -162,18 +162,13 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
                     res.records.append(rec)
             thrust = profile.thrust_curve.to_normalized(cmd.F, profile.actuator.thrust_max)
             sp = AttitudeTarget.rates_thrust(cmd.p, cmd.q, cmd.r, thrust, time_boot_ms=v.time_ms)
-            msg = None
             for _ in range(lat_steps):                 # the command in flight: the old one acts meanwhile
-                _, msg = v.advance_step()
+                v.advance_step()
             v.autopilot.accept_setpoint(sp, v.t)
             if kf:
                 kf.command_sent(profile.thrust_curve.to_newtons(thrust, profile.actuator.thrust_max),
                                 (cmd.p, cmd.q, cmd.r), t + t_lat)
-            ended = lat_steps == 0
-            while not ended:
-                ended, msg = v.advance_step()
-            if lat_steps == 0:
-                v.advance_tick()
+            v.advance_tick()                           # (to the tick's end, from wherever it is)
             if progress and k % 250 == 0:
                 progress(k / n_ticks)
     except FloatingPointError as e:
