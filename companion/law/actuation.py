@@ -7,15 +7,20 @@
     torque τz: with ``[F, τx, τy, τz]ᵀ = A·f`` (``Profile.mixer()``), ``0 ≤ A⁻¹[F*, τx, τy, τz]ᵀ ≤ f_max``
     is 8 half-planes in (τx, τy) — a convex polygon, possibly a segment or a point (F* = 0 or 4 f_max).
 
-Yaw is given up first.  Not every τz is reachable at F*: with ``F = Σ f_i`` and ``τz = Σ c_i f_i``
-(``c_i = A[3][i]``), the reachable τz at F* is the interval ``[min, max] Σ c_i f_i`` over
-``Σ f_i = F*, 0 ≤ f_i ≤ f_max`` — a fractional knapsack, solved exactly by filling rotors in order of
-``c_i``.  For the X frame that is ``|τz| ≤ k·min(F*, 4 f_max − F*)``.  A τz outside it is replaced by
-the nearest reachable value, which lies between τz and 0 (0 is always reachable: equal rotor
-thrusts); the caller gets that ``tau_z_used`` back and must command it.  Within the interval, (τx, τy)
-can always be met by some polygon point because the rotor pairs' differences are free (τx, τy set
-f1 − f2 and f3 − f4, τz and F set the pair sums).  F* outside [0, 4 f_max] is the thrust QP's job;
-here it is clamped (a no-op for any thrust QP output, which satisfies 0 ≤ F ≤ F_max exactly).
+Yaw is given up first, and gives no room to the others.  The mixers we fly with (ArduCopter's
+AP_MotorsMatrix::output_armed_stabilizing, PX4's sequential desaturation, the bundled plant) give roll
+and pitch the first claim on the rotors, then the collective thrust, and yaw only the headroom left:
+a yaw torque is never used to make room for roll, pitch or thrust.  So the polygon is taken at τz = 0
+— every (τx, τy) in it is delivered exactly together with F* whatever yaw is asked — and the yaw the
+mixer then delivers is :func:`delivered_yaw` (measured: with the polygon at the nominal τz, a
+px4-sih-quadx flight had M* in the set while the plant's mixer cut the thrust from 16.1 N to 14.0 N,
+and the altitude-velocity barrier was left by 27 mm/s with 0 infeasible steps).
+
+Not every τz is reachable at F*: with ``F = Σ f_i`` and ``τz = Σ c_i f_i`` (``c_i = A[3][i]``), the
+reachable τz at F* is the interval ``[min, max] Σ c_i f_i`` over ``Σ f_i = F*, 0 ≤ f_i ≤ f_max`` — a
+fractional knapsack, solved exactly by filling rotors in order of ``c_i`` (:func:`yaw_torque_range`);
+for the X frame that is ``|τz| ≤ k·min(F*, 4 f_max − F*)``.  F* outside [0, 4 f_max] is the thrust QP's
+job; here it is clamped (a no-op for any thrust QP output, which satisfies 0 ≤ F ≤ F_max exactly).
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ from mavlink_msgs.profile import Profile
 from companion.law.qp import LinearConstraint, thrust_input_constraints
 
 __all__ = ["thrust_input_constraints", "thrust_constraints_for", "torque_input_constraints",
-           "mixer_inverse", "rotor_thrusts", "yaw_torque_range"]
+           "mixer_inverse", "rotor_thrusts", "yaw_torque_range", "delivered_yaw"]
 
 
 def thrust_constraints_for(profile: Profile) -> list[LinearConstraint]:
@@ -84,10 +89,10 @@ def yaw_torque_range(profile: Profile, F: float) -> tuple[float, float]:
 
 def torque_input_constraints(profile: Profile, F_star: float, tau_z: float
                              ) -> tuple[list[LinearConstraint], float]:
-    """Hard (priority 0) input set of the torque QP in (τx, τy), and the τz it assumes.
+    """Hard (priority 0) input set of the torque QP in (τx, τy), and τz clipped to what F* allows.
 
-    Returns ``(constraints, tau_z_used)``; ``tau_z_used != tau_z`` means yaw authority was reduced
-    (see the module docstring).
+    Returns ``(constraints, tau_z_clipped)``.  For rotors the polygon is the one at τz = 0 (yaw gives
+    no room, module docstring); the yaw finally delivered at the chosen (τx, τy) is :func:`delivered_yaw`.
     """
     ac = profile.actuator
     if ac.model == "ideal":
@@ -101,8 +106,28 @@ def torque_input_constraints(profile: Profile, F_star: float, tau_z: float
     tz = min(hi, max(lo, float(tau_z)))
     cons = []
     for i, row in enumerate(mixer_inverse(profile)):
-        # f_i = row·[F, τx, τy, τz] = (row[1], row[2])·M + c0
-        c0 = row[0] * F + row[3] * tz
+        # f_i = row·[F, τx, τy, 0] = (row[1], row[2])·M + c0
+        c0 = row[0] * F
         cons.append(LinearConstraint((row[1], row[2]), c0, 0, f"f{i + 1}>=0"))
         cons.append(LinearConstraint((-row[1], -row[2]), fmax - c0, 0, f"f{i + 1}<=fmax"))
     return cons, tz
+
+
+def delivered_yaw(profile: Profile, F: float, tau_x: float, tau_y: float, tau_z: float) -> float:
+    """The yaw torque the mixer delivers for (F, τx, τy, τz) with (τx, τy) in the polygon at F: τz
+    scaled by the largest α ∈ [0, 1] that keeps every rotor in [0, f_max] (yaw takes only the headroom
+    roll, pitch and thrust leave).  Ideal actuators: τz clipped to its bound."""
+    ac = profile.actuator
+    if ac.model == "ideal":
+        tz = ac.torque_max[2]
+        return min(tz, max(-tz, float(tau_z)))
+    fmax = ac.rotor_thrust_max
+    alpha = 1.0
+    for row in mixer_inverse(profile):
+        base = row[0] * F + row[1] * tau_x + row[2] * tau_y
+        y = row[3] * tau_z
+        if y > 0.0 and base + y > fmax:
+            alpha = min(alpha, (fmax - base) / y)
+        elif y < 0.0 and base + y < 0.0:
+            alpha = min(alpha, base / -y)
+    return max(0.0, alpha) * tau_z

@@ -50,7 +50,7 @@ from .state import Model, VehicleState
 __all__ = [
     "Jet", "Constraint", "KINDS", "INPUT_DIM",
     "altitude_jet", "lateral_jet", "tilt_jet", "rectellipse_jet",
-    "barrier_jet", "barrier_value", "barrier_constraint",
+    "barrier_jet", "barrier_value", "barrier_constraint", "disturbance_margin",
     "ecbf_gains", "check_hurwitz", "ecbf_chain",
 ]
 
@@ -110,7 +110,8 @@ def altitude_jet(state: VehicleState, model: Model, order: int = 0, degree: int 
 
 def _altitude_jet(state: VehicleState, model: Model, order: int, degree: int) -> Jet:
     vals = (state.pos[2], state.vel[2])
-    return _from_chain(vals, model.gravity, (-state.R[2][2] / model.mass,), order, degree)
+    # z̈ = g + d_z − (R33/m) F: the estimated external acceleration is part of the drift.
+    return _from_chain(vals, model.gravity + state.dist[2], (-state.R[2][2] / model.mass,), order, degree)
 
 
 def _omega_dot_drift(state: VehicleState, model: Model) -> tuple[float, float]:
@@ -156,7 +157,9 @@ def lateral_jet(state: VehicleState, model: Model, F: float, axis: int, order: i
 def _lateral_jet(state: VehicleState, model: Model, F: float, axis: int, order: int, degree: int) -> Jet:
     k = -F / model.mass
     r3, d1, d2, g = _column3(state, model, axis)
-    vals = (state.pos[axis], state.vel[axis], k * r3, k * d1)
+    # ẍ_i = −(F/m) R_i3 + d_i with the external acceleration d held over the step (ḋ = 0, as Ḟ = 0);
+    # its uncertainty is a margin (barrier_constraint's ``dist_margin``).
+    vals = (state.pos[axis], state.vel[axis], k * r3 + state.dist[axis], k * d1)
     return _from_chain(vals, k * d2, (k * g[0], k * g[1]), order, degree)
 
 
@@ -268,6 +271,47 @@ def rectellipse_jet(jets: Sequence[Jet], centers: Sequence[float], limits: Seque
     derivs = (1.0 - total[0],) + tuple(fact[k] * -total[k] for k in range(1, d))
     hd = -total[d]
     return Jet(derivs, f * hd, tuple(-f * g for g in tgain))
+
+
+def _signal_sensitivity(jet: Jet, p: float, r: int, j: int) -> tuple[float, ...]:
+    """∂h^(k)/∂s^(j), k = 0..δ, of h = 1 − ((s − c)/p)^r − … for one signal s (the others do not depend on it).
+
+    With w = (s − c)/p as a series, ∂(w^r)/∂w_j = r·w^(r−1) shifted by j, and w_j = s^(j)/(j!·p), so
+    ∂h^(k)/∂s^(j) = −k!·r/(p·j!)·(w^(r−1))_(k−j): exact, no differencing.  Order k − j < δ never involves u."""
+    d = jet.degree
+    if j > d:
+        return (0.0,) * (d + 1)
+    fact = _FACT if d < len(_FACT) else tuple(math.factorial(k) for k in range(d + 1))
+    dv = jet.derivs
+    # (the caller has already subtracted the centre from derivs[0])
+    w = ([dv[0] / p] + [(dv[k] / fact[k]) / p for k in range(1, d)] + [(jet.drift / fact[d]) / p], (0.0,))
+    pc = _pow(w, r - 1)[0] if r > 1 else [1.0] + [0.0] * d
+    scale = -r / (p * fact[j])
+    return tuple(0.0 if k < j else fact[k] * scale * pc[k - j] for k in range(d + 1))
+
+
+def disturbance_margin(cfg: BarrierConfig, state: VehicleState, model: Model, F: float | None,
+                       gains: Sequence[float], eps: Sequence[float]) -> float:
+    """How much the ECBF constraint's b can fall when the external acceleration is wrong by up to ``eps``
+    (world axes, m/s²): Σ_i |∂b/∂d_i|·ε_i, to first order (a robust CBF, Jankovic 2018, with the
+    estimator's k·σ of d as the bound).  d enters z̈ or ẍ_i, i.e. derivative 2 − order of each signal."""
+    domain, orders = _check_config(cfg)
+    if domain == "tilt":
+        return 0.0
+    delta = RELATIVE_DEGREE[cfg.kind]
+    total = 0.0
+    for i, (o, c, p) in enumerate(zip(orders, cfg.center, cfg.limit)):
+        axis = 2 if domain == "altitude" else i
+        e = eps[axis]
+        if e <= 0.0:
+            continue
+        jet = _altitude_jet(state, model, o, delta) if domain == "altitude" else \
+            _lateral_jet(state, model, F, axis, o, delta)
+        jet = Jet((jet.derivs[0] - c,) + jet.derivs[1:], jet.drift, jet.gain)
+        sens = _signal_sensitivity(jet, p, cfg.r, 2 - o)
+        db = sum(k * sk for k, sk in zip(gains, sens)) + sens[delta]
+        total += abs(db) * e
+    return total
 
 
 # --------------------------------------------------------------------------------------------------
@@ -543,9 +587,12 @@ class Constraint:
 
 
 def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state: VehicleState, model: Model,
-                       F: float | None = None, *, gains: Sequence[float] | None = None) -> Constraint:
+                       F: float | None = None, *, gains: Sequence[float] | None = None,
+                       dist_margin: Sequence[float] | None = None) -> Constraint:
     """The ECBF constraint of barrier ``cfg`` at ``state``.
 
+    ``dist_margin`` (m/s², world axes): a bound on the error of ``state.dist``; the constraint is tightened
+    by what that error can take from it (:func:`disturbance_margin`).
     ``poles`` (λ_1..λ_δ > 0, poles[0] applied first, see ``ecbf_chain``); None means ``cfg.poles``.  Instead,
     raw ``gains`` K = (k0..k_{δ−1}) may be given (poles=None); they are checked with ``check_hurwitz`` and the
     chain is then left empty.  ``F``: None for altitude kinds (F is their input), the thrust F* otherwise.
@@ -569,4 +616,6 @@ def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state:
             raise ValueError(f"{cfg.kind}: relative degree {delta} needs {delta} ECBF poles, got {len(poles)}")
         chain = _chain(jet.derivs, coeffs)
     b = jet.drift + sum(k * d for k, d in zip(gains, jet.derivs))
+    if dist_margin is not None and cfg.kind != "tilt" and any(e > 0.0 for e in dist_margin):
+        b -= disturbance_margin(cfg, state, model, F, gains, dist_margin)
     return Constraint(cfg.kind, jet.gain, b, jet.derivs[0], jet.derivs, chain, jet.drift, gains)

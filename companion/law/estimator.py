@@ -101,7 +101,7 @@ POS, ETA, VEL, OMG, DAC, DOM = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 
 # Continuous white-noise PSDs (per √Hz) of what the known-input model misses.
 ACCEL_NOISE = 1e-5         # m/s² /√Hz, on ṙ̇ (fast unmodelled forces)
 ANG_ACCEL_NOISE = 1e-5    # rad/s² /√Hz, on Ω̇ (rate-loop mismatch, torque saturation)
-DIST_ACCEL_NOISE = 1e-5  # m/s³ /√Hz, random walk of d (wind changes)
+DIST_ACCEL_NOISE = 0.1  # m/s³ /√Hz, random walk of d (wind changes)
 DIST_ANG_NOISE = 1e-5     # rad/s³ /√Hz, random walk of δ
 KINEMATIC_NOISE = 1e-4     # on the pure integrators r, η (rounding; their models are exact)
 # While the vehicle is not following our commands (not yet in OFFBOARD, disarmed, on the ground under its own
@@ -234,8 +234,12 @@ class StateEstimator:
     def state(self) -> VehicleState:
         self._flush()
         x = self._xv.tolist()            # plain floats: the core's arithmetic is scalar
+        d = self.kf.P.diagonal().tolist()
+        sq = math.sqrt
         return VehicleState(self.t, (x[0], x[1], x[2]), (x[6], x[7], x[8]),
-                            euler_to_rotmat(x[3], x[4], x[5]), (x[9], x[10], x[11]))
+                            euler_to_rotmat(x[3], x[4], x[5]), (x[9], x[10], x[11]),
+                            (x[12], x[13], x[14]),
+                            (sq(max(d[12], 0.0)), sq(max(d[13], 0.0)), sq(max(d[14], 0.0))))
 
     def std(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """1-σ of the position and velocity estimates (from the covariance P)."""

@@ -29,7 +29,7 @@ from mavlink_msgs.profile import Profile
 from mavlink_msgs.scenario import BarrierConfig
 
 from . import qp
-from .actuation import torque_input_constraints
+from .actuation import delivered_yaw, torque_input_constraints
 from .qp import thrust_input_constraints
 from .barriers import barrier_constraint
 from .bridge import hold_gains, rate_limit_constraints, rates_to_torques, torques_to_rates
@@ -72,15 +72,20 @@ class FilterRecord:
 EST_K_DEFAULT = 2.0
 
 
-def estimation_margins(std_pos, std_vel, k: float) -> dict[str, tuple[float, ...]]:
+def estimation_margins(std_pos, std_vel, k: float, std_dist=None) -> dict[str, tuple[float, ...]]:
     """How far inside its limits each barrier is enforced to cover the estimate's error: k·σ of the
-    constrained states (the filter sees the estimate; the safety claim is on the truth)."""
+    constrained states (the filter sees the estimate; the safety claim is on the truth); and, under
+    "disturbance", k·σ of the external acceleration's estimate (m/s², world), which every barrier's
+    constraint is made robust to (:func:`companion.law.barriers.disturbance_margin`)."""
     if k <= 0:
         return {}
     sx, sy, sz = (k * v for v in std_pos)
     vx, vy, vz = (k * v for v in std_vel)
-    return {"altitude_position": (sz,), "altitude_velocity": (vz,), "altitude_combined": (sz, vz),
-            "lateral_position": (sx, sy), "lateral_velocity": (vx, vy)}
+    out = {"altitude_position": (sz,), "altitude_velocity": (vz,), "altitude_combined": (sz, vz),
+           "lateral_position": (sx, sy), "lateral_velocity": (vx, vy)}
+    if std_dist is not None:
+        out["disturbance"] = tuple(k * v for v in std_dist)
+    return out
 
 
 def _tightened(b, margins):
@@ -108,7 +113,7 @@ def _turned(state: VehicleState, dt: float) -> VehicleState:
          (-s * ky + c * kx * kz, s * kx + c * ky * kz, 1 - c * (kx * kx + ky * ky)))
     R = state.R
     Rn = tuple(tuple(sum(R[i][k] * E[k][j] for k in range(3)) for j in range(3)) for i in range(3))
-    return VehicleState(state.t, state.pos, state.vel, Rn, state.omega)
+    return VehicleState(state.t, state.pos, state.vel, Rn, state.omega, state.dist, state.dist_std)
 
 
 def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, profile: Profile,
@@ -127,7 +132,8 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     # vertical part F·R33 is taken at the hold's middle (the attitude turned by Ω·T/2): first order in T.
     alt = barriers.active(ALTITUDE_KINDS)
     s_alt = _turned(state, 0.5 * hold) if hold > 0.0 and alt else state
-    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, s_alt, model) for b in alt]
+    dm = margins.get("disturbance") if margins else None
+    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, s_alt, model, dist_margin=dm) for b in alt]
     cons = thrust_input_constraints(F_max) + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(alt, alt_c)]
     res_F = qp.solve_projection((F_nom,), cons, backend=backend)
@@ -140,8 +146,10 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     tau_nom = rates_to_torques(rates_nom, state.omega, model.inertia, gain)
     lat = barriers.active(LATERAL_KINDS)
     s_lat = _turned(state, 0.5 * hold) if hold > 0.0 and lat else state
-    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, s_lat, model, F=F_star) for b in lat]
+    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, s_lat, model, F=F_star, dist_margin=dm)
+             for b in lat]
     in_cons, tau_z = torque_input_constraints(profile, F_star, tau_nom[2])
+    cx = cy = 1.0
     if gain != tuple(profile.rate_gain):
         # The actuators bound the torque at the hold's start, τ0 = M / c, not its average M.
         cx, cy = gain[0] / profile.rate_gain[0], gain[1] / profile.rate_gain[1]
@@ -154,8 +162,10 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     M = res_M.u
     n_in_M = len(in_cons)
 
+    tau_z = delivered_yaw(profile, F_star, M[0] / cx, M[1] / cy, tau_z) if profile.actuator.model != "ideal" \
+        else tau_z
     rates = torques_to_rates((M[0], M[1], tau_z), state.omega, model.inertia, gain)
-    # Yaw passes (design §3) unless the rotor set forced τz down (then the rate that produces it).
+    # Yaw passes (design §3) unless the actuators cannot give it (then the rate that produces what they can).
     r_safe = nominal.r if tau_z == tau_nom[2] else rates[2]
     safe = RateCommand(F_star, rates[0], rates[1], r_safe)
     solve_time = time.perf_counter() - t0

@@ -21,6 +21,10 @@ class VehicleState:
     vel: Vec3
     R: Mat3
     omega: Vec3
+    # The estimated external acceleration (world, m/s²: wind, a mass or thrust-curve error) and its 1-σ.
+    # The barriers take it into their drift (r̈ = g e3 − (F/m) R e3 + d) and its uncertainty as a margin.
+    dist: Vec3 = (0.0, 0.0, 0.0)
+    dist_std: Vec3 = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -415,7 +415,7 @@ class CompanionCore:
             out += self._say(mavlink.MAV_SEVERITY_NOTICE, "telemetry back: resuming")
         state = self.estimator.state()
         self.filter.observe(state)
-        self.filter.margins = estimation_margins(*self.estimator.std(), self.cfg.est_k)
+        self.filter.margins = estimation_margins(*self.estimator.std(), self.cfg.est_k, state.dist_std)
         if not self.engaged:
             return out
         if self.cfg.lockstep_wait > 0 and self._nominal_stamp < t and self.hold is None:
