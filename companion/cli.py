@@ -140,10 +140,12 @@ FLY_EPILOG = """exit status:
 def cmd_fly(args) -> int:
     from mavlink_msgs.link import Link
 
+    from .law.config import check_events
     from .tools import pilot   # the offboard app: nominal cascade over MAVLink, no barriers
 
     scn = load_scenario(args.scenario)
     profile = load_profile(args.profile or scn.profile)
+    check_events(scn, profile)
     p = pilot.Pilot(scn, profile, target_system=args.target_system, rate_hz=args.rate_hz,
                     duration=args.duration, connect_timeout=args.connect_timeout,
                     telemetry_timeout=args.telemetry_timeout, now=time.monotonic(), clock=args.clock,

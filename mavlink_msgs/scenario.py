@@ -54,6 +54,46 @@ BARRIER_STATES = {"altitude_position": 1, "altitude_velocity": 1, "altitude_comb
                   "lateral_position": 2, "lateral_velocity": 2, "tilt": 1}
 
 
+# Even r from 2 to R_MAX.  Beyond 12 the rectellipse is a box with a cliff: (s/p)^r stays below 1e-3 up to
+# 0.56·p and the ECBF's gains then grow like r^δ within the last few per cent of the limit (r = 1000 was
+# accepted and flew +654 mm outside).
+R_MAX = 12
+POLE_MAX = 100.0      # 1/s: an ECBF pole beyond the autopilot's rate-loop bandwidth cannot be followed
+# The flight envelope a barrier may describe (SI; NED, so "above ground" is z < 0): per kind, the range of its
+# limits (half-widths) and the largest |centre|.  Outside it no multicopter we fly goes, and a value there is a
+# typo (centimetres for metres) or a set the vehicle cannot be kept in.  Velocity sets must contain hover
+# (|centre| < limit); an altitude set's centre must be above the ground.
+LIMIT_RANGE = {"altitude_position": (0.05, 1000.0), "altitude_velocity": (0.05, 20.0),
+               "lateral_position": (0.05, 10000.0), "lateral_velocity": (0.05, 40.0), "tilt": (0.05, 1.4)}
+CENTRE_MAX = {"altitude_position": 10000.0, "lateral_position": 100000.0}
+_AXES = {"altitude_position": ("altitude_position",), "altitude_velocity": ("altitude_velocity",),
+         "altitude_combined": ("altitude_position", "altitude_velocity"),
+         "lateral_position": ("lateral_position",) * 2, "lateral_velocity": ("lateral_velocity",) * 2,
+         "tilt": ("tilt",)}
+
+
+def barrier_bounds_error(kind: str, center, limit, r: int, poles) -> str | None:
+    """Why a barrier lies outside what the project accepts, as "field: reason" (None if it does not): r,
+    poles, and every centre and limit against the flight envelope (LIMIT_RANGE, CENTRE_MAX)."""
+    if kind != "tilt" and (not isinstance(r, int) or isinstance(r, bool) or r < 2 or r > R_MAX or r % 2):
+        return f"r: must be an even integer from 2 to {R_MAX}, got {r!r}"
+    if poles is not None and any(not 0.0 < p <= POLE_MAX for p in poles):
+        return f"poles: must be in (0, {POLE_MAX:g}] 1/s, got {list(poles)}"
+    for i, (axis, c, p) in enumerate(zip(_AXES[kind], center, limit)):
+        lo, hi = LIMIT_RANGE[axis]
+        field = f"[{i}]" if len(limit) > 1 else ""
+        if not lo <= p <= hi:
+            return f"limit{field}: {p:g} is outside the flight envelope [{lo:g}, {hi:g}]"
+        if axis.endswith("velocity") and not abs(c) < p:
+            return f"center{field}: {c:g} is not inside ±{p:g}: the set must contain hover (zero velocity)"
+        if axis == "altitude_position" and not c < 0.0:
+            return f"center{field}: z = {c:g} m is not above the ground (NED: z < 0)"
+        cmax = CENTRE_MAX.get(axis)
+        if cmax is not None and abs(c) > cmax:
+            return f"center{field}: {c:g} m is beyond ±{cmax:g} m"
+    return None
+
+
 @dataclass(frozen=True)
 class BarrierConfig:
     kind: str
@@ -131,15 +171,17 @@ def _barrier(i: int, b: dict, where: str) -> BarrierConfig:
     kind = b["kind"]
     if kind not in BARRIER_STATES:
         raise ProfileError(f"{w}: kind {kind!r} unknown; expected one of {sorted(BARRIER_STATES)}")
+    w = f"{w} ({kind})"
     n = BARRIER_STATES[kind]
     center = _vec(f"{w}.center", b["center"], n)
     limit = _vec(f"{w}.limit", b["limit"], n, positive=True)
     r = b.get("r", 4)
-    if not isinstance(r, int) or isinstance(r, bool) or r < 2 or r % 2:
-        raise ProfileError(f"{w}.r: must be an even integer >= 2, got {r!r}")
     poles = b.get("poles")
     if poles is not None:
         poles = _vec(f"{w}.poles", poles, RELATIVE_DEGREE[kind], positive=True)
+    why = barrier_bounds_error(kind, center, limit, r, poles)
+    if why:
+        raise ProfileError(f"{w}.{why}")
     enabled = b.get("enabled", True)
     if not isinstance(enabled, bool):
         raise ProfileError(f"{w}.enabled: expected true or false, got {enabled!r}")
@@ -151,7 +193,10 @@ def parse_scenario(data: dict, where: str) -> Scenario:
                {"seed", "noise", "barrier", "event", "wind"})
     ini = data["initial"]
     check_keys(f"{where} [initial]", ini, set(), {"position", "velocity", "attitude", "rates"})
-    initial = Initial(**{k: _vec(f"initial.{k}", v, 3) for k, v in ini.items()})
+    initial = Initial(**{k: _vec(f"{where} initial.{k}", v, 3) for k, v in ini.items()})
+    if initial.position[2] > 0.0:
+        raise ProfileError(f"{where} initial.position: z = {initial.position[2]:g} m is below the ground "
+                           f"(NED: the ground is z = 0, up is z < 0)")
     ref = data["reference"]
     check_keys(f"{where} [reference]", ref, {"amplitude", "omega", "offset"}, {"yaw"})
     yaw = ref.get("yaw", "atan2")

@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, replace
 
 from mavlink_msgs.profile import RELATIVE_DEGREE, Profile
-from mavlink_msgs.scenario import BARRIER_STATES, BarrierConfig
+from mavlink_msgs.scenario import BARRIER_STATES, BarrierConfig, barrier_bounds_error
 
 KIND_CODES = {"altitude_position": "AP", "altitude_velocity": "AV", "altitude_combined": "AZ",
               "lateral_position": "LP", "lateral_velocity": "LV", "tilt": "TL"}
@@ -82,9 +82,13 @@ class BarrierSet:
         torque QP infeasible.  A pilot holding a tilt (an open-loop attitude-rate app) does exactly that
         after being braked at one edge, so position alone is not a safe configuration.  Unless
         QS_LV_AUTO = 0, a velocity barrier at IMPLIED_FRACTION of that crossing speed is enforced too.
+        For r ≠ 4 the same speed scale is used: the input gain ∝ ((s − c)/p)^(r−1) vanishes near the centre
+        for every even r while the drift grows with the speed's fourth power (measured, default campaign
+        envelope, r = 6 and 8 without a velocity barrier: +0.7 to +10.8 m after hundreds of infeasible steps;
+        with it, two of five such flights held and the others' excess fell ×4–×8).
         """
         lp, lv = self._cfg["lateral_position"], self._cfg["lateral_velocity"]
-        if not (self.auto_velocity and lp.enabled and not lv.enabled and lp.r == 4):
+        if not (self.auto_velocity and lp.enabled and not lv.enabled):
             return None
         k0 = math.prod(lp.poles)
         limit = tuple(IMPLIED_FRACTION * p * (k0 / 24.0) ** 0.25 for p in lp.limit)
@@ -174,8 +178,9 @@ def _split(name: str) -> tuple[str, str, int]:
 
 
 def _validate(c: BarrierConfig) -> None:
-    if c.r < 2 or c.r % 2:
-        raise ValueError(f"r must be an even integer >= 2, got {c.r}")
+    why = barrier_bounds_error(c.kind, c.center, c.limit, c.r, c.poles)
+    if why:
+        raise ValueError(f"{c.kind}.{why}")
     if not all(v > 0 and math.isfinite(v) for v in c.limit):
         raise ValueError(f"limits must be finite and > 0, got {c.limit}")
     if not all(math.isfinite(v) for v in c.center):
@@ -186,3 +191,16 @@ def _validate(c: BarrierConfig) -> None:
         raise ValueError(f"{c.kind} needs {RELATIVE_DEGREE[c.kind]} poles, got {c.poles}")
     if not all(p > 0 and math.isfinite(p) for p in c.poles):
         raise ValueError(f"poles must be finite and > 0 (a Hurwitz ECBF polynomial), got {c.poles}")
+
+
+def check_events(scn, profile: Profile) -> None:
+    """Apply the scenario's timed parameter events, in order, to a fresh barrier set: an event that would be
+    refused in flight is refused when the scenario is read, naming the file, the time and the parameter
+    (a run must not fail mid-flight on what could be known before take-off)."""
+    from mavlink_msgs.profile import ProfileError
+    bs = BarrierSet(profile, scn.barriers)
+    for ev in scn.events:
+        for name, value in ev.set.items():
+            why = bs.set_param(name, value)
+            if why:
+                raise ProfileError(f"{scn.path or scn.name} [[event]] at t = {ev.t:g} s: {why}")

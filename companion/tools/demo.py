@@ -25,7 +25,10 @@ import sys
 import time
 from pathlib import Path
 
+from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario
+
+from ..law.config import check_events
 
 from . import report as report_mod
 from .progress import Progress
@@ -109,6 +112,7 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     its duration); ``rate_hz``: the plant's telemetry rate (default 250); ``seed``: its noise seed
     (default the scenario's)."""
     scn = load_scenario(name)
+    check_events(scn, load_profile(scn.profile))
     run = out / scn.name
     run.mkdir(parents=True, exist_ok=True)
     for stale in ("truth.csv", "flight.tlog", "records.csv"):

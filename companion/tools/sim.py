@@ -25,7 +25,7 @@ from plant.truth import HEADER, TruthLog
 from plant.vehicle import Vehicle
 from plant.wind import Wind
 
-from ..law.config import BarrierSet
+from ..law.config import BarrierSet, check_events
 from ..law.estimator import StateEstimator
 from .metrics import barrier_figures, rms, tracking_errors_inside
 from ..law.nominal import nominal_command
@@ -103,6 +103,7 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
     v = make_vehicle(scn, profile, noise=noise, seed=seed)
     model = Model.from_profile(profile)
     barriers = BarrierSet(profile, scn.barriers)
+    check_events(scn, profile)
     kf = StateEstimator(profile, noise_scale=noise) if estimator == "kalman" else None
     events = list(scn.events)
     res = SimResult(scn.name, filtered, noise, estimator, duration)
