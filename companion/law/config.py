@@ -34,6 +34,15 @@ PRIORITY = {"tilt": 1, "altitude_position": 2, "altitude_combined": 2, "lateral_
 # an open-loop pitch-and-hold pilot against lateral position ±2 m alone made 600 of 3000 torque QPs
 # infeasible and left the set by 0.4 m; with ±3 m/s still 208; with ±2 m/s none.
 IMPLIED_FRACTION = 0.5
+# Feasible by construction (issue 12).  Along the edge of an ECBF's set the chain is tight and a position s
+# approaches its limit like e^(−λ1 t): at speed v the deceleration it asks is λ1·v.  So the first pole of every
+# position barrier is kept at or below the available acceleration over the fastest speed the set allows
+# (its velocity barrier's limit, or the implied one): λ1 ≤ a / v_max.  Available: laterally g·tan(tilt) at the
+# tilt limit (DEFAULT_TILT when no tilt barrier bounds it), vertically the lesser of g (thrust off) and
+# F_max·cos(tilt)/m − g; each less DESIGN_WIND, the steady wind the law must still brake against (the
+# campaign envelope's largest: 25 % of the weight).  Poles above the bound are lowered and the banner says so.
+DEFAULT_TILT = 0.6         # rad: the attitude the law counts on when no tilt barrier bounds it
+DESIGN_WIND = 0.25         # x g: the steady external acceleration the braking budget keeps in reserve
 # Placeholders for kinds a scenario does not configure (disabled until enabled by parameter).
 _DEFAULTS = {"altitude_position": ((-3.0,), (2.0,)), "altitude_velocity": ((0.0,), (1.0,)),
              "altitude_combined": ((-3.0, 0.0), (2.0, 1.0)), "lateral_position": ((0.0, 0.0), (2.0, 2.0)),
@@ -66,13 +75,71 @@ class BarrierSet:
         self.auto_velocity = True  # QS_LV_AUTO: enforce the velocity limit position barriers need
 
     def active(self, kinds=None) -> list[ActiveBarrier]:
-        out = [ActiveBarrier(c, c.poles) for k, c in self._cfg.items()
-               if c.enabled and (kinds is None or k in kinds)]
-        if kinds is None or "lateral_velocity" in kinds:
-            implied = self.implied_velocity()
+        plan = self._plan()
+        return [b for b in plan["active"] if kinds is None or b.cfg.kind in kinds]
+
+    def adjustments(self) -> list[str]:
+        """What the set enforces beyond its configuration, and why (for the banner and STATUSTEXT)."""
+        return list(self._plan()["notes"])
+
+    def accelerations(self) -> tuple[float, float]:
+        """(lateral, vertical) acceleration the law counts on for braking, m/s² (see DEFAULT_TILT)."""
+        tilt = self._cfg["tilt"].limit[0] if self._cfg["tilt"].enabled else DEFAULT_TILT
+        f = self.profile.frame
+        g, reserve = f.gravity, DESIGN_WIND * f.gravity
+        a_xy = g * math.tan(tilt) - reserve
+        a_z = min(g, self.profile.actuator.thrust_max * math.cos(tilt) / f.mass - g) - reserve
+        return a_xy, a_z
+
+    def _plan(self) -> dict:
+        """The barriers enforced (implied velocity barriers added, position poles lowered to what the
+        vehicle can brake), computed once per configuration version."""
+        cached = getattr(self, "_plan_cache", None)
+        key = (self.version, self.auto_velocity)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        notes: list[str] = []
+        cfg = self._cfg
+        out = [ActiveBarrier(c, c.poles) for c in cfg.values() if c.enabled]
+        a_xy, a_z = self.accelerations()
+        for kind in ("lateral_position", "altitude_position"):
+            if not cfg[kind].enabled:
+                continue
+            i = next(j for j, b in enumerate(out) if b.cfg.kind == kind)
+            poles = cfg[kind].poles
+            a = a_xy if kind == "lateral_position" else a_z
+            implied = None
+            for _ in range(8):        # the lateral implied speed depends on the poles: a short fixed point
+                if kind == "lateral_position":
+                    lv = cfg["lateral_velocity"] if cfg["lateral_velocity"].enabled else None
+                    implied = None if lv else self._implied_lateral(poles)
+                    lv = lv or (implied.cfg if implied else None)
+                    v_max = max(abs(c) + p for c, p in zip(lv.center, lv.limit)) if lv else None
+                else:
+                    av = next((cfg[k] for k in ("altitude_velocity", "altitude_combined") if cfg[k].enabled), None)
+                    implied = None if av else self._implied_altitude(a)
+                    av = av or (implied.cfg if implied else None)
+                    v_max = abs(av.center[-1]) + av.limit[-1] if av else None
+                if v_max is None or a <= 0.0 or poles[0] <= a / v_max * (1.0 + 1e-9):
+                    break
+                poles = (a / v_max,) + tuple(poles[1:])
             if implied is not None:
                 out.append(implied)
-        return out
+                notes.append(f"{implied.cfg.kind} ±{[round(v, 3) for v in implied.cfg.limit]} m/s implied by "
+                             f"{kind} (QS_LV_AUTO=0 disables)")
+            if poles != cfg[kind].poles:
+                out[i] = ActiveBarrier(out[i].cfg, poles)
+                notes.append(f"{kind}: first pole {cfg[kind].poles[0]:.3g} -> {poles[0]:.3g} 1/s, so that braking "
+                             f"from {v_max:.3g} m/s asks at most the {a:.3g} m/s^2 available")
+        lateral = any(cfg[k].enabled for k in ("lateral_position", "lateral_velocity"))
+        if self.auto_velocity and lateral and not cfg["tilt"].enabled:
+            tl = cfg["tilt"]
+            out.append(ActiveBarrier(BarrierConfig("tilt", (0.0,), (DEFAULT_TILT,), 4, tl.poles, True), tl.poles))
+            notes.append(f"tilt ±{DEFAULT_TILT:g} rad implied by the lateral barriers: their braking budget assumes "
+                         f"it (QS_LV_AUTO=0 disables)")
+        plan = {"active": out, "notes": tuple(notes)}
+        self._plan_cache = (key, plan)
+        return plan
 
     def implied_velocity(self) -> ActiveBarrier | None:
         """The lateral velocity barrier the lateral position barrier needs, when none is configured.
@@ -87,13 +154,27 @@ class BarrierSet:
         envelope, r = 6 and 8 without a velocity barrier: +0.7 to +10.8 m after hundreds of infeasible steps;
         with it, two of five such flights held and the others' excess fell ×4–×8).
         """
+        return self._implied_lateral(self._cfg["lateral_position"].poles)
+
+    def _implied_lateral(self, poles) -> ActiveBarrier | None:
         lp, lv = self._cfg["lateral_position"], self._cfg["lateral_velocity"]
         if not (self.auto_velocity and lp.enabled and not lv.enabled):
             return None
-        k0 = math.prod(lp.poles)
+        k0 = math.prod(poles)
         limit = tuple(IMPLIED_FRACTION * p * (k0 / 24.0) ** 0.25 for p in lp.limit)
         cfg = BarrierConfig("lateral_velocity", (0.0, 0.0), limit, 4, lv.poles, True)
         return ActiveBarrier(cfg, lv.poles)
+
+    def _implied_altitude(self, a_z: float) -> ActiveBarrier | None:
+        """The altitude velocity barrier the altitude position barrier needs, when no altitude velocity
+        (or combined) barrier is configured: ±sqrt(a_z·p), the speed from which the available vertical
+        acceleration stops the vehicle within half the set (measured: a px4-sih-quadx flight whose
+        reference dived at 7.7 m/s² reached 6.4 m/s inside a ±2.95 m set and left it by 4 m)."""
+        ap, av = self._cfg["altitude_position"], self._cfg["altitude_velocity"]
+        if not (self.auto_velocity and ap.enabled and a_z > 0.0):
+            return None
+        cfg = BarrierConfig("altitude_velocity", (0.0,), (math.sqrt(a_z * ap.limit[0]),), 4, av.poles, True)
+        return ActiveBarrier(cfg, av.poles)
 
     def get(self, kind: str) -> BarrierConfig:
         return self._cfg[kind]

@@ -634,6 +634,7 @@ class CompanionCore:
         if name not in names:
             self.counters.params_refused += 1
             return self._say(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name!r}")
+        before = self.barriers.adjustments()
         why = self.set_param(name, float(msg.param_value))
         out = []
         if why:
@@ -641,6 +642,9 @@ class CompanionCore:
             out += self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {why}")
         else:
             self.counters.params_set += 1
+            for note in self.barriers.adjustments():
+                if note not in before:       # what the new configuration makes the law enforce beyond it
+                    out += self._say(mavlink.MAV_SEVERITY_NOTICE, f"adjusted: {note}")
         # The protocol answers a PARAM_SET with the value now in force (the old one if refused).
         return out + [Out(GROUND, msg=param_value(name, self.get_param(name), names.index(name), len(names)))]
 

@@ -207,9 +207,11 @@ def banner(core: CompanionCore, vehicle: str, commander: str, gcs: list[str]) ->
         lines.append("  barriers: none enabled (commands pass the actuator limits only)")
     for b in act:
         c = b.cfg
-        implied = c.kind == "lateral_velocity" and not core.barriers.get("lateral_velocity").enabled
+        implied = not core.barriers.get(c.kind).enabled
         lines.append(f"  barrier {c.kind}: centre {list(c.center)} limit ±{[round(v, 3) for v in c.limit]} r={c.r} "
-                     f"poles {list(b.poles)}" + (" (implied by lateral_position; QS_LV_AUTO=0 disables)" if implied else ""))
+                     f"poles {[round(p, 3) for p in b.poles]}" + (" (implied)" if implied else ""))
+    for note in core.barriers.adjustments():
+        lines.append(f"  adjusted: {note}")
     cfg = core.cfg
     lines.append(f"  failsafes: commander silent > {cfg.cmd_timeout:g} s -> braking hold; "
                  f"telemetry silent > {cfg.tlm_timeout:g} s -> blind level hold")
