@@ -38,16 +38,23 @@ def test_paper_experiment_barriers_hold_on_the_truth(flights, name):
         assert b["excess"] <= tol, f"{b['kind']} exceeded its limit by {b['excess']:.4f} after entry"
 
 
+# Which barriers each experiment starts outside of (paper §V: initial ẋ and ż outside their sets), from the
+# scenario files' initial states — written out, so an experiment whose start moved inside fails here.
+STARTS_OUTSIDE = {"altitude": {"altitude_velocity"}, "lateral-position": set(), "lateral-velocity": set(),
+                  "unified": {"lateral_velocity", "altitude_velocity"}}
+
+
 @pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
 def test_paper_experiment_states_starting_outside_enter(flights, name):
     scn, _, s = flights[name]
+    outside = {b["kind"] for b in s["barriers"] if not b["started_inside"]}
+    assert outside == STARTS_OUTSIDE[name]
     for b in s["barriers"]:
         if not b["started_inside"]:
             assert b["entry_times"], f"{b['kind']} started outside and never entered"
             assert b["entry_times"][0] < 5.0
-    if name == "unified":   # the paper's unified start: ẋ and ż outside their sets
-        outside = {b["kind"] for b in s["barriers"] if not b["started_inside"]}
-        assert {"lateral_velocity", "altitude_velocity"} <= outside
+        else:
+            assert b["excess"] <= TOL[STATE_KIND[b["kind"]]]
 
 
 def test_mid_flight_limit_change_is_obeyed(flights):
@@ -59,13 +66,13 @@ def test_mid_flight_limit_change_is_obeyed(flights):
     assert lv["excess"] <= TOL["velocity"]
 
 
-@pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
-def test_paper_experiment_tracks_where_the_reference_is_inside(flights, name):
-    _, _, s = flights[name]
-    if s["tracking_rows"]:
-        assert s["tracking_max_inside_m"] < 0.05
-    if name == "lateral-velocity":      # the one experiment whose reference is inside for long
-        assert s["tracking_rows"] > 1000
+def test_paper_experiment_tracks_where_the_reference_is_inside(flights):
+    """Only lateral-velocity has its reference well inside every set for long (the others sweep 1.5x the
+    limits); there the filter must not get in the way of tracking."""
+    rows = {name: flights[name][2]["tracking_rows"] for name in PAPER_EXPERIMENTS}
+    assert rows["lateral-velocity"] > 1000
+    assert flights["lateral-velocity"][2]["tracking_max_inside_m"] < 0.05
+    assert all(rows[n] == 0 for n in PAPER_EXPERIMENTS if n != "lateral-velocity"), rows
 
 
 @pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
