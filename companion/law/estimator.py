@@ -101,7 +101,23 @@ POS, ETA, VEL, OMG, DAC, DOM = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 
 # Continuous white-noise PSDs (per √Hz) of what the known-input model misses.
 ACCEL_NOISE = 1e-5         # m/s² /√Hz, on ṙ̇ (fast unmodelled forces)
 ANG_ACCEL_NOISE = 1e-5    # rad/s² /√Hz, on Ω̇ (rate-loop mismatch, torque saturation)
-DIST_ACCEL_NOISE = 0.1  # m/s³ /√Hz, random walk of d (wind changes)
+DIST_ACCEL_NOISE = 0.01  # m/s³ /√Hz, random walk of d while the air is calm
+# The paper's flights were tuned with 1e-5 (no wind).  With it the estimate of d followed a gust like a slow
+# average, 0.15 m/s and 6 cm RMS off the truth in a campaign flight (raw telemetry: 0.016 m/s), and the truth
+# left an altitude set by 0.22 m while the estimate stayed inside; even a gust of 4 % of g (σ) left the estimate
+# 2.5 cm RMS off, overconfident (σ ~1 mm), with velocity innovations that looked consistent.  0.1 follows gusts
+# but makes a calm flight's estimate noisier and its margins wider (paper lateral-position 5 cm inside its
+# limit).  Measured (paper's four + five gusty campaign flights, worst excess): calm 1e-5 → +30 mm on a
+# near-calm flight; 0.01 → paper's four ≤ +0.1 mm, gusty flights −104 … +5.3 mm; 0.03 → +27 mm.  So 0.01 while
+# calm, and the random walk is switched to GUST_ACCEL_NOISE
+# while the velocity innovations say the model misses something (their normalised square, averaged over
+# GUST_TAU, above GUST_ENTER per component) or the estimate of d itself keeps moving (its spread over the last
+# GUST_HOLD s above GUST_SPREAD); calm otherwise.
+GUST_ACCEL_NOISE = 0.1   # m/s³ /√Hz
+GUST_TAU = 0.2           # s, averaging of the normalised innovation squared
+GUST_ENTER = 2.0         # x its expected value (1 per component)
+GUST_HOLD = 2.0          # s: gusty until d has been steady this long
+GUST_SPREAD = 0.05       # m/s², per axis: d steadier than this is a steady wind
 DIST_ANG_NOISE = 1e-5     # rad/s³ /√Hz, random walk of δ
 KINEMATIC_NOISE = 1e-4     # on the pure integrators r, η (rounding; their models are exact)
 # While the vehicle is not following our commands (not yet in OFFBOARD, disarmed, on the ground under its own
@@ -160,6 +176,12 @@ class StateEstimator:
             self._sel[k] = (rows, rows[:, None] * N + rows, r, np.diag(r))
         self._Qc = np.diag([KINEMATIC_NOISE ** 2] * 6 + [ACCEL_NOISE ** 2] * 3 + [ANG_ACCEL_NOISE ** 2] * 3
                            + [DIST_ACCEL_NOISE ** 2] * 3 + [DIST_ANG_NOISE ** 2] * 3)
+        self._Qc_gust = self._Qc.copy()
+        self._Qc_gust[DAC, DAC] = np.eye(3) * GUST_ACCEL_NOISE ** 2
+        self.gusty = False              # the disturbance model switched to GUST_ACCEL_NOISE
+        self._nis = 0.0                 # averaged normalised velocity innovation squared, per component
+        self._nis_t: float | None = None
+        self._d_hist: list = []         # (t, d) over the last GUST_HOLD s
         self._Qc_unknown = self._Qc.copy()
         self._Qc_unknown[VEL, VEL] = np.eye(3) * UNKNOWN_ACCEL_NOISE ** 2
         self._Qc_unknown[OMG, OMG] = np.eye(3) * UNKNOWN_ANG_ACCEL_NOISE ** 2
@@ -313,10 +335,32 @@ class StateEstimator:
         if iyaw is not None:       # measure yaw on the estimate's side of the ±π cut
             psi = float(x[5, 0])
             z[iyaw] = psi + wrap_pi(z[iyaw] - psi)
-        self._update(z, *self._sel[k])
+        nis = self._update(z, *self._sel[k])
         x[5, 0] = wrap_pi(float(x[5, 0]))
+        if nis is not None:
+            self._watch_gusts(t, nis)
 
-    def _update(self, z: np.ndarray, rows: np.ndarray, block: np.ndarray, r: np.ndarray, R: np.ndarray) -> None:
+    def _watch_gusts(self, t: float, nis: float) -> None:
+        """Switch the disturbance model between calm and gusty (see GUST_ACCEL_NOISE)."""
+        if self._nis_t is None:
+            self._nis_t, self._nis = t, 1.0
+        a = min(1.0, max(t - self._nis_t, 0.0) / GUST_TAU)
+        self._nis += a * (nis - self._nis)
+        self._nis_t = t
+        hist = self._d_hist
+        if not hist or t - hist[-1][0] >= 0.1:          # d sampled at 10 Hz: its spread over GUST_HOLD
+            hist.append((t, (float(self._xv[12]), float(self._xv[13]), float(self._xv[14]))))
+            while hist[0][0] < t - GUST_HOLD:
+                hist.pop(0)
+            if self.gusty and self._nis <= GUST_ENTER and hist[0][0] <= t - 0.9 * GUST_HOLD:
+                spread = max(max(h[1][i] for h in hist) - min(h[1][i] for h in hist) for i in range(3))
+                if spread < GUST_SPREAD:
+                    self.gusty = False
+        if self._nis > GUST_ENTER:
+            self.gusty = True
+
+    def _update(self, z: np.ndarray, rows: np.ndarray, block: np.ndarray, r: np.ndarray, R: np.ndarray
+                ) -> float | None:
         """filterpy's ``KalmanFilter.update`` (Joseph form) for a measurement z = H x + v, v ~ N(0, R),
         where H only selects ``rows`` of the state: term for term the same algebra, on the filter's
         own x and P, without multiplying by H —
@@ -339,9 +383,17 @@ class StateEstimator:
             KT = np.linalg.solve(P.take(block) + R, HP)
         K = KT.T
         xv = self._xv
-        xv += (z - xv.take(rows)) @ KT
+        nu = z - xv.take(rows)
+        xv += nu @ KT
+        # velocity rows (6..8) come 4th-6th in the position message: their normalised innovation squared
+        nis = None
+        if rows[3] == 6:
+            sv = (P.take(block[3:6, 3:6].diagonal()) + r[3:6]).tolist()
+            n3 = nu[3:6].tolist()
+            nis = (n3[0] * n3[0] / sv[0] + n3[1] * n3[1] / sv[1] + n3[2] * n3[2] / sv[2]) / 3.0
         A = P - K @ HP                           # (I − K H) P
         kf.P = A - (A.take(rows, 1) - K * r) @ KT
+        return nis
 
     def _reset_prior(self) -> None:
         """Forget everything: the next measurements of each kind initialise their states."""
@@ -351,6 +403,7 @@ class StateEstimator:
         self.t = None
         self._have = {"pos": False, "att": False}
         self._queue = []
+        self._nis_t, self._d_hist = None, []
 
     def state_at(self, t: float) -> VehicleState:
         """The estimate predicted to vehicle time t (≥ its own) under the commands sent, without
@@ -404,13 +457,13 @@ class StateEstimator:
           attitude-independent part of the Jacobian (level hover: W = I, no tilt coupling) — the
           tilt terms change Q by O(h²) of what is already small;
         * per axis of the discrete rate loop (see _predict_step): aⁿ and (1 + a)/2·(1 − aⁿ)/(n (1 − a))."""
-        key = (h, self.input_known)
+        key = (h, self.input_known, self.gusty)
         c = self._h_cache.get(key)
         if c is None:
             if len(self._h_cache) >= _H_CACHE_MAX:
                 self._h_cache.clear()
             A0 = self._A0
-            Qc = self._Qc if self.input_known else self._Qc_unknown
+            Qc = self._Qc_unknown if not self.input_known else self._Qc_gust if self.gusty else self._Qc
             AQ = A0 @ Qc
             Q = Qc * h + (AQ + AQ.T) * (0.5 * h * h) + (AQ @ A0.T) * (h ** 3 / 3.0)
             hr = 1.0 / RATE_LOOP_HZ
