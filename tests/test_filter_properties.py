@@ -476,3 +476,21 @@ def test_thrust_never_leaves_its_limits_even_when_a_barrier_asks_for_more(F_nom)
     climbing = VehicleState(0.0, (0.0, 0.0, -4.95), (0.0, 0.0, -6.0), euler_to_rotmat(0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     _, rec = certify(climbing, RateCommand(F_nom, 0.0, 0.0, 0.0), bs, PROFILE, MODEL)
     assert rec.safe[0] == 0.0
+
+
+def test_predicted_overshoot_is_the_braking_distance_beyond_the_gap():
+    """Independent arithmetic: 0.5 m inside a z limit, moving out at 3 m/s, braking at 5 m/s²: 0.9 − 0.5 m;
+    moving in: 0; a velocity barrier 0.2 m/s outside: 0.2; a lateral one along an axis: the same 1-D case."""
+    from companion.law.safety_filter import predicted_overshoot
+    level = euler_to_rotmat(0.0, 0.0, 0.0)
+    ap = BarrierConfig("altitude_position", (-3.0,), (1.0,), 2)
+    out = VehicleState(0.0, (0.0, 0.0, -2.5), (0.0, 0.0, 3.0), level, (0.0, 0.0, 0.0))
+    assert predicted_overshoot(ap, out, 5.0) == pytest.approx(0.9 - 0.5, abs=1e-12)
+    back = VehicleState(0.0, (0.0, 0.0, -2.5), (0.0, 0.0, -3.0), level, (0.0, 0.0, 0.0))
+    assert predicted_overshoot(ap, back, 5.0) == 0.0
+    av = BarrierConfig("altitude_velocity", (0.0,), (0.75,), 4)
+    fast = VehicleState(0.0, (0.0, 0.0, -3.0), (0.0, 0.0, 0.95), level, (0.0, 0.0, 0.0))
+    assert predicted_overshoot(av, fast, 5.0) == pytest.approx(0.2, abs=1e-12)
+    lp = BarrierConfig("lateral_position", (0.0, 0.0), (2.0, 2.0), 4)
+    side = VehicleState(0.0, (1.5, 0.0, -3.0), (3.0, 0.0, 0.0), level, (0.0, 0.0, 0.0))
+    assert predicted_overshoot(lp, side, 5.0) == pytest.approx(0.9 - 0.5, abs=1e-12)

@@ -61,6 +61,9 @@ class FilterRecord:
     torque_status: str
     intervened: bool
     solve_time: float                     # s, both QPs with their constraint assembly
+    # On infeasible steps: (kind, predicted overshoot) of each relaxed barrier — how far beyond its set the
+    # state goes even braking at the input limits (m or m/s; predicted_overshoot).  () otherwise.
+    overshoot: tuple[tuple[str, float], ...] = ()
 
     @property
     def infeasible(self) -> bool:
@@ -179,9 +182,40 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
             reports.append(BarrierReport(b.cfg.kind, c.h, margin, k in res.active, k in res.relaxed, c.chain))
     intervened = (abs(F_star - F_nom) > INTERVENE_TOL or abs(M[0] - tau_nom[0]) > INTERVENE_TOL
                   or abs(M[1] - tau_nom[1]) > INTERVENE_TOL)
+    overshoot = ()
+    if res_F.status != "optimal" or res_M.status != "optimal":
+        a_xy, a_z = barriers.accelerations()
+        overshoot = tuple((b.cfg.kind, predicted_overshoot(b.cfg, state, a_z if b.cfg.kind in ALTITUDE_KINDS else a_xy))
+                          for b, rep in zip(alt + lat, reports) if rep.relaxed)
     rec = FilterRecord(state.t, (F_nom, tau_nom[0], tau_nom[1]), (F_star, M[0], M[1]), tuple(reports),
-                       res_F.status, res_M.status, intervened, solve_time)
+                       res_F.status, res_M.status, intervened, solve_time, overshoot)
     return safe, rec
+
+
+def predicted_overshoot(cfg: BarrierConfig, state: VehicleState, a_brake: float) -> float:
+    """How far beyond its set a barrier's state goes at least, braking at ``a_brake`` from now (≥ 0; m or m/s).
+
+    With w_i = (s_i − c_i)/p_i and ρ = (Σ|w_i|^r)^(1/r) (≤ 1 inside), the distance to the boundary is at least
+    |1 − ρ|·min p_i (ρ is a norm of w, and ‖w‖_r ≤ ‖w‖_2 ≤ ‖s‖/min p; exact in one dimension).  Position
+    barriers: the outward speed v along ∇ρ, braked at a from that gap g inside, goes v²/(2a) − g beyond it.
+    Velocity barriers and tilt: the input acts on the state itself, so only the distance already outside."""
+    if cfg.kind == "tilt":
+        return max(0.0, math.acos(max(-1.0, min(1.0, state.R[2][2]))) - cfg.limit[0])
+    lateral = cfg.kind.startswith("lateral")
+    axes = (0, 1) if lateral else (2,) * len(cfg.limit)
+    sigs = [(state.vel if (cfg.kind.endswith("velocity") or (cfg.kind == "altitude_combined" and i == 1))
+             else state.pos)[ax] for i, ax in enumerate(axes)]
+    w = [(sg - c) / p for sg, c, p in zip(sigs, cfg.center, cfg.limit)]
+    rho = sum(abs(x) ** cfg.r for x in w) ** (1.0 / cfg.r)
+    gap = (1.0 - rho) * min(cfg.limit)
+    if cfg.kind in ("lateral_position", "altitude_position") and a_brake > 0.0:
+        grad = [math.copysign(abs(x) ** (cfg.r - 1), x) / p for x, p in zip(w, cfg.limit)]
+        n = math.sqrt(sum(g * g for g in grad))
+        if n > 0.0:
+            v_out = sum(g * state.vel[ax] for g, ax in zip(grad, axes)) / n
+            if v_out > 0.0:
+                return max(0.0, v_out * v_out / (2.0 * a_brake) - gap)
+    return max(0.0, -gap)
 
 
 @dataclass

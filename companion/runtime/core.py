@@ -549,8 +549,10 @@ class CompanionCore:
             if not self._infeasible_episode:
                 self._infeasible_episode = True
                 relaxed = ",".join(KIND_CODES[b.kind] for b in rec.barriers if b.relaxed)
+                over = " ".join(f"{KIND_CODES[k]}+{v:.2f}" for k, v in rec.overshoot if v > 0.0)
                 out += self._say(mavlink.MAV_SEVERITY_WARNING,
-                                 f"QP infeasible ({rec.thrust_status}/{rec.torque_status}), relaxed {relaxed or '-'}")
+                                 f"QP infeasible ({rec.thrust_status}/{rec.torque_status}), relaxed {relaxed or '-'}"
+                                 + (f"; overshoot at least {over}" if over else ""))
         else:
             self._infeasible_episode = False
         return out
