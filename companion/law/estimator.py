@@ -113,7 +113,10 @@ DIST_ACCEL_NOISE = 0.01  # m/s³ /√Hz, random walk of d while the air is calm
 # while the velocity innovations say the model misses something (their normalised square, averaged over
 # GUST_TAU, above GUST_ENTER per component) or the estimate of d itself keeps moving (its spread over the last
 # GUST_HOLD s above GUST_SPREAD); calm otherwise.
-GUST_ACCEL_NOISE = 0.1   # m/s³ /√Hz
+# m/s³ /√Hz.  An Ornstein–Uhlenbeck gust of 1-σ s and correlation time τ changes at 2s²/τ (PSD): the envelope's
+# 0.24 m/s² over 2.5 s is 0.2; measured on eight gusty campaign flights, 0.1 → 0.3 → 1.0: worst lateral velocity
+# +26.6 → +15.4 → −1.2 mm/s on one, but 1.0 let another (rotors) go infeasible for 344 steps (+1.2 m); 0.3 the best.
+GUST_ACCEL_NOISE = 0.3
 GUST_TAU = 0.2           # s, averaging of the normalised innovation squared
 GUST_ENTER = 2.0         # x its expected value (1 per component)
 GUST_HOLD = 2.0          # s: gusty until d has been steady this long
