@@ -176,3 +176,21 @@ def test_telemetry_later_than_the_loop_covers_brakes_to_a_hold_and_resumes():
     said, holds, k, w = fly(0.002, 4.0, core, k, w)
     assert any("telemetry timing back" in t for t in said), said
     assert core.hold is None
+
+
+def test_a_parameter_that_makes_the_law_adjust_says_so():
+    """Enabling lateral position alone (no velocity, no tilt barrier) by PARAM_SET: the law adds the implied
+    barriers and lowers the pole; the GCS is told each adjustment by STATUSTEXT, not only the banner."""
+    from mavlink_msgs.dialect import mavlink as m
+    core = CompanionCore(PROFILE, BarrierSet(PROFILE), CoreConfig())
+    gcs = new_encoder(255, 190)
+    msg = m.MAVLink_param_set_message(1, 191, b"QS_LP_EN", 1.0, m.MAV_PARAM_TYPE_REAL32)
+    raw = msg.pack(gcs)
+    out = []
+    for parsed in PARSER.parse_buffer(raw) or []:
+        out += core.from_ground(parsed, raw, 0.0)
+    assert texts(out)                                   # STATUSTEXT went to the ground ...
+    notes = core.notes                                  # ... whole texts, before 50-character chunking
+    adj = core.barriers.adjustments()
+    assert any(n.startswith("lateral_velocity") for n in adj) and any(n.startswith("tilt") for n in adj)
+    assert all(f"adjusted: {n}" in notes for n in adj), (adj, notes)

@@ -86,12 +86,13 @@ def _sq_errors(est: VehicleState, truth: VehicleState) -> dict[str, float]:
 def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True, noise: float | None = None,
         estimator: str = "auto", duration: float | None = None, truth_path: str | Path | None = None,
         seed: int | None = None, keep_records: bool = False, progress=None, est_k: float = EST_K_DEFAULT,
-        latency: float = 0.0, predict: bool = True) -> SimResult:
+        latency: float = 0.0, predict: bool = True, barriers: BarrierSet | None = None) -> SimResult:
     """Fly ``scn`` in-process; the truth rows come back as columns (and to ``truth_path``).
 
     ``latency`` (s, whole physics steps): each command acts that long after the tick it answers, as in
     real time; with ``predict`` the estimate is predicted to then (the companion's timing model),
-    without it the command is certified on the tick's estimate as if it acted at the tick."""
+    without it the command is certified on the tick's estimate as if it acted at the tick.  ``barriers``: fly
+    with this barrier set (e.g. one whose parameters were changed) instead of the scenario's."""
     profile = profile or load_profile(scn.profile)
     noise = scn.noise if noise is None else noise
     seed = scn.seed if seed is None else seed
@@ -102,7 +103,7 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
     duration = scn.duration if duration is None else duration
     v = make_vehicle(scn, profile, noise=noise, seed=seed)
     model = Model.from_profile(profile)
-    barriers = BarrierSet(profile, scn.barriers)
+    barriers = barriers if barriers is not None else BarrierSet(profile, scn.barriers)
     check_events(scn, profile)
     kf = StateEstimator(profile, noise_scale=noise) if estimator == "kalman" else None
     events = list(scn.events)

@@ -1,0 +1,141 @@
+"""The robust law beyond the paper's four flights (issue 12), in-process on the plant's truth: campaign flights
+that used to leave their sets, each flown with the part of the law that fixed it and, where that part can be
+switched off, without it — so each check can fail on its own claim."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from companion.law.config import DEFAULT_TILT, DESIGN_WIND, BarrierSet
+from companion.law.estimator import StateEstimator
+from companion.tools import sim
+from mavlink_msgs.profile import load_profile
+from mavlink_msgs.scenario import BarrierConfig, Initial, Reference, Scenario, Wind
+
+PX4 = load_profile("px4-sih-quadx")
+PAPER = load_profile("paper")
+
+
+def worst(scn: Scenario, res) -> dict[str, float]:
+    s = sim.summarize(scn, load_profile(scn.profile), res)
+    return {b["kind"]: b["excess"] for b in s["barriers"]}
+
+
+# Default-envelope campaign flight 8 (seed 1): the reference dives at 7.7 m/s² through a ±2.95 m altitude set
+# with poles of 5.1 /s, on px4-sih-quadx (20 N for 1 kg), with wind and gusts.
+DIVE = Scenario(
+    "dive", "campaign seed 1, flight 8", "px4-sih-quadx", 6.0, 105894130, 1.0,
+    Initial((0.0, 0.0, -8.408841714000674), (0.14454, 0.03708, 0.09172)),
+    Reference((2.5074, 3.6512, 6.3923), (0.79135, 1.06164, 1.10526), (0.0, 0.0, -6.94868556567252), "atan2"),
+    (BarrierConfig("altitude_position", (-6.94868556567252,), (2.955030954943217,), 2, (5.110136478064704,) * 2),),
+    wind=Wind((1.3497, 1.0750, 0.0), 0.45503, 1.92902))
+
+
+def test_braking_budget_lowers_the_pole_and_implies_a_speed_limit():
+    bs = BarrierSet(PX4, DIVE.barriers)
+    a_xy, a_z = bs.accelerations()
+    g = PX4.frame.gravity
+    # independent arithmetic: 20 N at 0.6 rad for 1 kg less g, or g, less 25 % of g; laterally g·tan 0.6 less the same
+    assert a_z == pytest.approx(min(g, 20.0 * math.cos(DEFAULT_TILT) / 1.0 - g) - DESIGN_WIND * g)
+    assert a_xy == pytest.approx(g * math.tan(DEFAULT_TILT) - DESIGN_WIND * g)
+    act = {b.cfg.kind: b for b in bs.active()}
+    v = math.sqrt(a_z * 2.955030954943217)
+    assert act["altitude_velocity"].cfg.limit == pytest.approx((v,))
+    assert act["altitude_position"].poles[0] == pytest.approx(a_z / v)
+    assert act["altitude_position"].poles[1] == pytest.approx(5.110136478064704)
+    notes = bs.adjustments()
+    assert any("altitude_velocity" in n and "implied" in n for n in notes)
+    assert any(n.startswith("altitude_position: first pole 5.11 -> ") for n in notes)
+    assert bs.set_param("QS_LV_AUTO", 0.0) is None            # the implied barriers can be switched off
+    assert "altitude_velocity" not in {b.cfg.kind for b in bs.active()}
+
+
+def test_a_lateral_barrier_without_tilt_gets_the_tilt_its_budget_assumes():
+    bs = BarrierSet(PAPER, (BarrierConfig("lateral_velocity", (0.0, 0.0), (1.0, 1.0)),))
+    tilt = [b for b in bs.active() if b.cfg.kind == "tilt"]
+    assert len(tilt) == 1 and tilt[0].cfg.limit == (DEFAULT_TILT,)
+    with_tilt = BarrierSet(PAPER, (BarrierConfig("lateral_velocity", (0.0, 0.0), (1.0, 1.0)),
+                                   BarrierConfig("tilt", (0.0,), (0.3,))))
+    assert [b.cfg.limit for b in with_tilt.active() if b.cfg.kind == "tilt"] == [(0.3,)]
+
+
+def test_the_dive_holds_with_the_budget_and_leaves_without_it():
+    held = worst(DIVE, sim.run(DIVE))
+    assert held["altitude_position"] <= 0.005, held
+    # the same flight with the configuration as written (no implied speed limit; the pole then stays too)
+    bs = BarrierSet(PX4, DIVE.barriers)
+    assert bs.set_param("QS_LV_AUTO", 0.0) is None
+    unguarded = sim.run(DIVE, barriers=bs)
+    assert worst(DIVE, unguarded)["altitude_position"] > 0.5
+
+
+# Campaign flight 37 (seed 1): arducopter-sitl, an altitude set of ±0.73 m, a lateral reference of 5.8 m at
+# 1.1 rad/s, wind 9 % of the weight and gusts of 0.43 N (σ) in every axis, also vertical.
+GUSTY = Scenario(
+    "gusty", "campaign seed 1, flight 37", "arducopter-sitl", 6.0, 296143693, 0.45133931364622604,
+    Initial((0.0, 0.0, -4.59289617829598), (0.05548, -0.24844, -0.07002)),
+    Reference((5.8358, 4.9432, 1.8377), (1.10633, 0.80050, 0.29367), (0.0, 0.0, -4.3462291525862895), 0.0),
+    (BarrierConfig("altitude_position", (-4.3462291525862895,), (0.7336776163896442,), 4, (2.5784555191384104,) * 2),),
+    wind=Wind((1.6391, 2.1987, 0.0), 0.4311647529740989, 2.8065250116146943))
+
+
+def test_gusts_are_followed_and_held_against():
+    res = sim.run(GUSTY)
+    assert worst(GUSTY, res)["altitude_position"] <= 0.005
+    assert res.est_sq_err["position"] < 0.01               # m RMS (the paper-tuned filter: 0.06)
+
+
+def test_the_estimator_switches_to_its_gust_model_in_gusts_only():
+    """Fed the plant's noisy telemetry at hover: calm air keeps the calm model; gusts of 10 % of the weight
+    switch it within a second."""
+    from mavlink_msgs.messages import AttitudeTarget
+    from plant import dynamics
+    from plant.vehicle import Vehicle
+    from plant.wind import Wind as PlantWind
+
+    def gusty_share(gust: float) -> float:
+        v = Vehicle(PAPER, dynamics.State(0.0, 0.0, -30.0), physics_hz=1000.0, rate_hz=250.0, seed=3,
+                    wind=PlantWind((0.0, 0.0, 0.0), gust, 1.0, seed=4))
+        kf = StateEstimator(PAPER)
+        thrust = PAPER.hover_thrust
+        F = PAPER.thrust_curve.to_newtons(thrust, PAPER.actuator.thrust_max)
+        n = g = 0
+        for k in range(1000):
+            m = v.sensors.measure(v.state)
+            kf.update_position(v.t, m.position, m.velocity)
+            kf.update_attitude(v.t, m.euler, m.rates)
+            if k > 250:
+                n += 1
+                g += kf.gusty
+            rates = (-2.0 * m.euler[0], -2.0 * m.euler[1], 0.0)
+            v.autopilot.accept_setpoint(AttitudeTarget.rates_thrust(*rates, thrust, time_boot_ms=v.time_ms), v.t)
+            kf.command_sent(F, rates)
+            v.advance_tick()
+        return g / n
+    assert gusty_share(0.0) < 0.05
+    assert gusty_share(0.1 * PAPER.frame.mass * PAPER.frame.gravity) > 0.8
+
+
+# A steady downdraft of 20 % of the weight while the reference dives through the altitude floor.
+DOWNDRAFT = Scenario(
+    "downdraft", "steady vertical disturbance", "paper", 8.0, 7, 1.0,
+    Initial((0.0, 0.0, -3.0)), Reference((0.0, 0.0, 3.0), (0.0, 0.0, 0.6), (0.0, 0.0, -3.0), 0.0),
+    (BarrierConfig("altitude_position", (-3.0,), (1.5,)),),
+    wind=Wind((0.0, 0.0, 0.2 * 0.45 * 9.81), 0.0, 1.0))
+
+
+def test_the_estimated_disturbance_is_in_the_barriers_drift():
+    """Held with the estimate of d in the drift; taken as zero (its margin too), the truth goes below the floor
+    by the disturbance's share of the braking: the check fails without the drift term."""
+    import companion.law.barriers as B
+    assert worst(DOWNDRAFT, sim.run(DOWNDRAFT))["altitude_position"] <= 0.005
+    real = B._altitude_jet
+
+    def blind(state, model, order, degree):
+        return real(B.VehicleState(state.t, state.pos, state.vel, state.R, state.omega), model, order, degree)
+    B._altitude_jet = blind
+    try:
+        assert worst(DOWNDRAFT, sim.run(DOWNDRAFT))["altitude_position"] > 0.02
+    finally:
+        B._altitude_jet = real
