@@ -139,3 +139,20 @@ def test_the_estimated_disturbance_is_in_the_barriers_drift():
         assert worst(DOWNDRAFT, sim.run(DOWNDRAFT))["altitude_position"] > 0.02
     finally:
         B._altitude_jet = real
+
+
+def test_the_rate_limit_keeps_the_tilt_when_a_tight_velocity_set_goes_infeasible():
+    """Lateral velocity ±0.3 m/s (the paper's lateral-velocity flight otherwise): its torque QP goes infeasible
+    often, and the least-margin relaxation answers at the torque limits.  With the rates kept within
+    RATE_LIMIT the tilt barrier holds; without (QS_LV_AUTO = 0), runs of those answers spin the vehicle up and
+    the tilt is lost too (measured: −183 mrad inside against +433 mrad outside)."""
+    from dataclasses import replace
+    from mavlink_msgs.scenario import load_scenario
+    lv = load_scenario("lateral-velocity")
+    scn = replace(lv, events=(), duration=10.0, barriers=tuple(
+        replace(b, limit=(0.3, 0.3)) if b.kind == "lateral_velocity" else b for b in lv.barriers))
+    bs = BarrierSet(PAPER, scn.barriers)
+    assert bs.rate_limit() is not None and any(n.startswith("roll and pitch rates") for n in bs.adjustments())
+    assert worst(scn, sim.run(scn))["tilt"] <= 0.0
+    assert bs.set_param("QS_LV_AUTO", 0.0) is None and bs.rate_limit() is None
+    assert worst(scn, sim.run(scn, barriers=bs))["tilt"] > 0.05

@@ -43,6 +43,16 @@ IMPLIED_FRACTION = 0.5
 # campaign envelope's largest: 25 % of the weight).  Poles above the bound are lowered and the banner says so.
 DEFAULT_TILT = 0.6         # rad: the attitude the law counts on when no tilt barrier bounds it
 DESIGN_WIND = 0.25         # x g: the steady external acceleration the braking budget keeps in reserve
+# While a lateral barrier is active, the roll and pitch rates are kept within RATE_LIMIT by a CBF of the same
+# class as the tilt barrier (h = ω² − p² − q², δ = 1 in torque, pole RATE_POLE; safety_filter.rate_constraint).
+# Why: when the torque QP is infeasible the least-margin relaxation answers with a single point, a vertex at the
+# torque limits, and a run of such steps spun the vehicle up to 8–11 rad/s; the tilt barrier then could not stop
+# the rotation in time and was given up too (lateral velocity ±0.3 m/s, paper profile: tilt +433 mrad, lateral
+# velocity +1.48 m/s, 3,224 infeasible steps).  With the rate kept: tilt held, +0.14 m/s.  Measured over the same
+# 100 default-envelope flights, flights holding every barrier: none 43, 3 rad/s → 44 (4 rad/s), 48 (6 rad/s), 45
+# (10 rad/s); the paper's four unchanged.
+RATE_LIMIT = 6.0           # rad/s
+RATE_POLE = 20.0           # 1/s
 # Placeholders for kinds a scenario does not configure (disabled until enabled by parameter).
 _DEFAULTS = {"altitude_position": ((-3.0,), (2.0,)), "altitude_velocity": ((0.0,), (1.0,)),
              "altitude_combined": ((-3.0, 0.0), (2.0, 1.0)), "lateral_position": ((0.0, 0.0), (2.0, 2.0)),
@@ -91,6 +101,12 @@ class BarrierSet:
         a_z = min(g, self.profile.actuator.thrust_max * math.cos(tilt) / f.mass - g) - reserve
         return a_xy, a_z
 
+    def rate_limit(self) -> float | None:
+        """The roll/pitch rate the law keeps (RATE_LIMIT) while a lateral barrier is active, else None."""
+        if self.auto_velocity and any(self._cfg[k].enabled for k in ("lateral_position", "lateral_velocity")):
+            return RATE_LIMIT
+        return None
+
     def _plan(self) -> dict:
         """The barriers enforced (implied velocity barriers added, position poles lowered to what the
         vehicle can brake), computed once per configuration version."""
@@ -137,6 +153,9 @@ class BarrierSet:
             out.append(ActiveBarrier(BarrierConfig("tilt", (0.0,), (DEFAULT_TILT,), 4, tl.poles, True), tl.poles))
             notes.append(f"tilt ±{DEFAULT_TILT:g} rad implied by the lateral barriers: their braking budget assumes "
                          f"it (QS_LV_AUTO=0 disables)")
+        if self.rate_limit() is not None:
+            notes.append(f"roll and pitch rates kept within ±{RATE_LIMIT:g} rad/s while a lateral barrier is active, "
+                         f"so that no run of relaxed steps spins the vehicle up (QS_LV_AUTO=0 disables)")
         plan = {"active": out, "notes": tuple(notes)}
         self._plan_cache = (key, plan)
         return plan

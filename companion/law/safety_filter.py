@@ -33,7 +33,7 @@ from .actuation import delivered_yaw, torque_input_constraints
 from .qp import thrust_input_constraints
 from .barriers import barrier_constraint
 from .bridge import hold_gains, rate_limit_constraints, rates_to_torques, torques_to_rates
-from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
+from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, RATE_POLE, BarrierSet
 from .nominal import RateCommand
 from .state import Model, VehicleState
 
@@ -161,6 +161,9 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     in_cons = list(in_cons) + rate_limit_constraints(state.omega, model.inertia, gain)
     cons_M = in_cons + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(lat, lat_c)]
+    w_max = barriers.rate_limit() if lat else None
+    if w_max is not None:
+        cons_M.append(rate_constraint(state, model, w_max, RATE_POLE, (cx, cy)))
     res_M = qp.solve_projection((tau_nom[0], tau_nom[1]), cons_M, backend=backend)
     M = res_M.u
     n_in_M = len(in_cons)
@@ -190,6 +193,19 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     rec = FilterRecord(state.t, (F_nom, tau_nom[0], tau_nom[1]), (F_star, M[0], M[1]), tuple(reports),
                        res_F.status, res_M.status, intervened, solve_time, overshoot)
     return safe, rec
+
+
+def rate_constraint(state: VehicleState, model: Model, w_max: float, pole: float,
+                    hold_factor: tuple[float, float] = (1.0, 1.0)) -> qp.LinearConstraint:
+    """The roll/pitch rate CBF h = ω_max² − p² − q² ≥ 0 as a torque-QP row of the tilt barrier's class:
+    ḣ + λh ≥ 0 with ḣ = −2p ṗ − 2q q̇ and, from eq:omega_accel, ṗ = (τx − (Iz − Iy) q r)/Ix, q̇ = (τy − (Ix − Iz) r p)/Iy;
+    the torque at the hold's start is M / c (``hold_factor`` = c per axis, see certify)."""
+    p, q, r = state.omega
+    ix, iy, iz = model.inertia
+    gx, gy = (iz - iy) * q * r, (ix - iz) * r * p
+    a = (-2.0 * p / (ix * hold_factor[0]), -2.0 * q / (iy * hold_factor[1]))
+    b = 2.0 * p * gx / ix + 2.0 * q * gy / iy + pole * (w_max * w_max - p * p - q * q)
+    return qp.LinearConstraint(a, b, PRIORITY["tilt"], "rate")
 
 
 def predicted_overshoot(cfg: BarrierConfig, state: VehicleState, a_brake: float) -> float:
