@@ -49,8 +49,8 @@ DESIGN_WIND = 0.25         # x g: the steady external acceleration the braking b
 # torque limits, and a run of such steps spun the vehicle up to 8–11 rad/s; the tilt barrier then could not stop
 # the rotation in time and was given up too (lateral velocity ±0.3 m/s, paper profile: tilt +433 mrad, lateral
 # velocity +1.48 m/s, 3,224 infeasible steps).  With the rate kept: tilt held, +0.14 m/s.  Measured over the same
-# 100 default-envelope flights, flights holding every barrier: none 43, 3 rad/s → 44 (4 rad/s), 48 (6 rad/s), 45
-# (10 rad/s); the paper's four unchanged.
+# 100 default-envelope flights, flights holding every barrier: no limit 43; 4 rad/s 44; 6 rad/s 47; 10 rad/s 45;
+# the paper's four unchanged.
 RATE_LIMIT = 6.0           # rad/s
 RATE_POLE = 20.0           # 1/s
 # Placeholders for kinds a scenario does not configure (disabled until enabled by parameter).
