@@ -295,18 +295,20 @@ def disturbance_margin(cfg: BarrierConfig, state: VehicleState, model: Model, F:
     """How much the ECBF constraint's b can fall when the external acceleration is wrong by up to ``eps``
     (world axes, m/s²): Σ_i |∂b/∂d_i|·ε_i, to first order (a robust CBF, Jankovic 2018, with the
     estimator's k·σ of d as the bound).  d enters z̈ or ẍ_i, i.e. derivative 2 − order of each signal."""
-    domain, orders = _check_config(cfg)
-    if domain == "tilt":
+    return _disturbance_margin(cfg, _barrier_jets(cfg, state, model, F)[1], gains, eps)
+
+
+def _disturbance_margin(cfg: BarrierConfig, jets, gains: Sequence[float], eps: Sequence[float]) -> float:
+    """disturbance_margin from the barrier's signal jets (None: tilt, which d does not enter)."""
+    if jets is None:
         return 0.0
+    domain, orders = KINDS[cfg.kind]
     delta = RELATIVE_DEGREE[cfg.kind]
     total = 0.0
-    for i, (o, c, p) in enumerate(zip(orders, cfg.center, cfg.limit)):
-        axis = 2 if domain == "altitude" else i
-        e = eps[axis]
+    for i, (o, c, p, jet) in enumerate(zip(orders, cfg.center, cfg.limit, jets)):
+        e = eps[2 if domain == "altitude" else i]
         if e <= 0.0:
             continue
-        jet = _altitude_jet(state, model, o, delta) if domain == "altitude" else \
-            _lateral_jet(state, model, F, axis, o, delta)
         jet = Jet((jet.derivs[0] - c,) + jet.derivs[1:], jet.drift, jet.gain)
         sens = _signal_sensitivity(jet, p, cfg.r, 2 - o)
         db = sum(k * sk for k, sk in zip(gains, sens)) + sens[delta]
@@ -419,6 +421,12 @@ def barrier_jet(cfg: BarrierConfig, state: VehicleState, model: Model, F: float 
     Altitude kinds: u = (F,), and ``F`` must be None (it is the input).  Lateral kinds and tilt:
     u = (τx, τy), and ``F`` (the thrust QP's F*) is required.  ``cfg.enabled`` is the caller's business.
     """
+    return _barrier_jets(cfg, state, model, F)[0]
+
+
+def _barrier_jets(cfg: BarrierConfig, state: VehicleState, model: Model, F: float | None):
+    """(the barrier's jet, its signals' jets) — the signals' jets (None for tilt) also serve
+    :func:`disturbance_margin`, so a constraint computes them once."""
     domain, orders = _check_config(cfg)
     _check_state(state)
     _check_model(model)
@@ -434,9 +442,9 @@ def barrier_jet(cfg: BarrierConfig, state: VehicleState, model: Model, F: float 
         if domain == "tilt":
             # h = R33 − cos θ_max: linear in R33, so h's jet is R33's shifted by a constant.
             j = _tilt_jet(state, model)
-            return Jet((j.derivs[0] - math.cos(cfg.limit[0]),) + j.derivs[1:], j.drift, j.gain)
+            return Jet((j.derivs[0] - math.cos(cfg.limit[0]),) + j.derivs[1:], j.drift, j.gain), None
         jets = [_lateral_jet(state, model, F, axis, o, delta) for axis, o in enumerate(orders)]
-    return rectellipse_jet(jets, cfg.center, cfg.limit, cfg.r)
+    return rectellipse_jet(jets, cfg.center, cfg.limit, cfg.r), jets
 
 
 def barrier_value(cfg: BarrierConfig, state: VehicleState) -> float:
@@ -597,7 +605,7 @@ def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state:
     raw ``gains`` K = (k0..k_{δ−1}) may be given (poles=None); they are checked with ``check_hurwitz`` and the
     chain is then left empty.  ``F``: None for altitude kinds (F is their input), the thrust F* otherwise.
     """
-    jet = barrier_jet(cfg, state, model, F)
+    jet, signal_jets = _barrier_jets(cfg, state, model, F)
     delta = jet.degree
     if gains is not None:
         if poles is not None:
@@ -617,5 +625,5 @@ def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state:
         chain = _chain(jet.derivs, coeffs)
     b = jet.drift + sum(k * d for k, d in zip(gains, jet.derivs))
     if dist_margin is not None and cfg.kind != "tilt" and any(e > 0.0 for e in dist_margin):
-        b -= disturbance_margin(cfg, state, model, F, gains, dist_margin)
+        b -= _disturbance_margin(cfg, signal_jets, gains, dist_margin)
     return Constraint(cfg.kind, jet.gain, b, jet.derivs[0], jet.derivs, chain, jet.drift, gains)

@@ -83,6 +83,7 @@ class BarrierSet:
             self._cfg[cfg.kind] = full
         self.version = 0          # bumped on every change (for reporting)
         self.auto_velocity = True  # QS_LV_AUTO: enforce the velocity limit position barriers need
+        self._plan_cache = None    # (version, auto_velocity) -> what _plan computed for it
 
     def active(self, kinds=None) -> list[ActiveBarrier]:
         plan = self._plan()
@@ -101,16 +102,17 @@ class BarrierSet:
         a_z = min(g, self.profile.actuator.thrust_max * math.cos(tilt) / f.mass - g) - reserve
         return a_xy, a_z
 
+    def _lateral_enabled(self) -> bool:
+        return self._cfg["lateral_position"].enabled or self._cfg["lateral_velocity"].enabled
+
     def rate_limit(self) -> float | None:
         """The roll/pitch rate the law keeps (RATE_LIMIT) while a lateral barrier is active, else None."""
-        if self.auto_velocity and any(self._cfg[k].enabled for k in ("lateral_position", "lateral_velocity")):
-            return RATE_LIMIT
-        return None
+        return RATE_LIMIT if self.auto_velocity and self._lateral_enabled() else None
 
     def _plan(self) -> dict:
         """The barriers enforced (implied velocity barriers added, position poles lowered to what the
         vehicle can brake), computed once per configuration version."""
-        cached = getattr(self, "_plan_cache", None)
+        cached = self._plan_cache
         key = (self.version, self.auto_velocity)
         if cached is not None and cached[0] == key:
             return cached[1]
@@ -147,8 +149,7 @@ class BarrierSet:
                 out[i] = ActiveBarrier(out[i].cfg, poles)
                 notes.append(f"{kind}: first pole {cfg[kind].poles[0]:.3g} -> {poles[0]:.3g} 1/s, so that braking "
                              f"from {v_max:.3g} m/s asks at most the {a:.3g} m/s^2 available")
-        lateral = any(cfg[k].enabled for k in ("lateral_position", "lateral_velocity"))
-        if self.auto_velocity and lateral and not cfg["tilt"].enabled:
+        if self.auto_velocity and self._lateral_enabled() and not cfg["tilt"].enabled:
             tl = cfg["tilt"]
             out.append(ActiveBarrier(BarrierConfig("tilt", (0.0,), (DEFAULT_TILT,), 4, tl.poles, True), tl.poles))
             notes.append(f"tilt ±{DEFAULT_TILT:g} rad implied by the lateral barriers: their braking budget assumes "
@@ -160,8 +161,9 @@ class BarrierSet:
         self._plan_cache = (key, plan)
         return plan
 
-    def implied_velocity(self) -> ActiveBarrier | None:
-        """The lateral velocity barrier the lateral position barrier needs, when none is configured.
+    def _implied_lateral(self, poles) -> ActiveBarrier | None:
+        """The lateral velocity barrier the lateral position barrier (with these poles) needs, when none is
+        configured.
 
         With r = 4 the position barrier's input gain vanishes at its centre, where its ECBF reduces to
         k0 ≥ 24·Σ(v_i/p_i)⁴ (design §3): a vehicle crossing the centre faster than p·(k0/24)^¼ makes the
@@ -173,9 +175,6 @@ class BarrierSet:
         envelope, r = 6 and 8 without a velocity barrier: +0.7 to +10.8 m after hundreds of infeasible steps;
         with it, two of five such flights held and the others' excess fell ×4–×8).
         """
-        return self._implied_lateral(self._cfg["lateral_position"].poles)
-
-    def _implied_lateral(self, poles) -> ActiveBarrier | None:
         lp, lv = self._cfg["lateral_position"], self._cfg["lateral_velocity"]
         if not (self.auto_velocity and lp.enabled and not lv.enabled):
             return None

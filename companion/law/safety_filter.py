@@ -168,8 +168,7 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     M = res_M.u
     n_in_M = len(in_cons)
 
-    tau_z = delivered_yaw(profile, F_star, M[0] / cx, M[1] / cy, tau_z) if profile.actuator.model != "ideal" \
-        else tau_z
+    tau_z = delivered_yaw(profile, F_star, M[0] / cx, M[1] / cy, tau_z)
     rates = torques_to_rates((M[0], M[1], tau_z), state.omega, model.inertia, gain)
     # Yaw passes (design §3) unless the actuators cannot give it (then the rate that produces what they can).
     r_safe = nominal.r if tau_z == tau_nom[2] else rates[2]
