@@ -9,15 +9,20 @@ Bad profiles, scenarios or options are a clear message on stderr and exit status
 """
 from __future__ import annotations
 
-import argparse
-import math
-import signal
 import sys
-import time
-from pathlib import Path
 
-from mavlink_msgs.profile import ProfileError, load_profile
-from mavlink_msgs.scenario import builtin_scenarios, load_scenario
+try:    # Ctrl-C while Python imports us (before main() runs): one line, exit 130, as main() does
+    import argparse
+    import math
+    import signal
+    import time
+    from pathlib import Path
+
+    from mavlink_msgs.profile import ProfileError, load_profile
+    from mavlink_msgs.scenario import builtin_scenarios, load_scenario
+except KeyboardInterrupt:
+    print("safety-companion: interrupted", file=sys.stderr)
+    raise SystemExit(130) from None
 
 DEFAULT_FLY_CONNECT = "udpin:127.0.0.1:14540"   # MAVSDK's offboard port (it listens: udpin://:14540)
 PAPER_EXPERIMENTS = ("altitude", "lateral-position", "lateral-velocity", "unified")
@@ -86,18 +91,48 @@ def cmd_run(args) -> int:
     if args.lockstep_wait is not None:
         cfg.lockstep_wait = args.lockstep_wait
     cfg.set_guid_options = args.set_guid_options
+    key = _trust_options(args, cfg)
     profile = load_profile(profile_name)
     core = process.make_core(profile, cfg, barrier_cfgs, noise_scale=args.noise_scale)
+    given = " and ".join(f"{flag} {v}" for flag, v in (("--config", args.config), ("--scenario", args.scenario)) if v)
+    if not core.barriers.active() and not args.no_barriers:
+        raise ValueError(f"run: no barriers enabled ({given or 'none given'}): give --scenario or --config with enabled "
+                         f"[[barrier]] tables, or --no-barriers to run guarding only the actuator limits")
+    if core.barriers.active() and args.no_barriers:
+        kinds = ", ".join(c.kind for c in barrier_cfgs if c.enabled)
+        raise ValueError(f"run: --no-barriers, but {given} enables barriers ({kinds}): drop one or the other")
     gcs = args.gcs if args.gcs is not None else [process.DEFAULT_GCS]
     gcs = [g for g in gcs if g != "none"]
     print(process.banner(core, args.vehicle, args.commander, gcs), flush=True)
     proc = process.CompanionProcess(core, args.vehicle, args.commander, gcs,
                                     log=(lambda *a, **k: None) if args.quiet else print, tlog=args.tlog,
-                                    records=args.records)
+                                    records=args.records, signing_key=key,
+                                    require_signed_commander=args.require_signed_commander)
     # SIGTERM and SIGINT stop the loop cleanly: counters said, tlog flushed.
     stopped_by = stop_on_signals(proc)
     proc.run()
     return 130 if signal.SIGINT in stopped_by else 0
+
+
+def _trust_options(args, cfg) -> bytes | None:
+    """The signing key and who may write the barrier parameters (CoreConfig.param_writes), from run's flags."""
+    from mavlink_msgs.signing import key_from_file
+    if args.vehicle_system is not None:
+        if not 1 <= args.vehicle_system <= 255:
+            raise ValueError(f"--vehicle-system: a MAVLink system id is 1..255, got {args.vehicle_system}")
+        cfg.vehicle_system = args.vehicle_system
+    if args.signing_key is None:
+        if args.require_signed_commander:
+            raise ValueError("--require-signed-commander needs --signing-key FILE")
+        cfg.param_writes = "unsigned" if args.allow_unsigned_params else "none"
+        return None
+    if args.allow_unsigned_params:
+        raise ValueError("--allow-unsigned-params contradicts --signing-key: with a key only signed writes count")
+    key, warnings = key_from_file(args.signing_key)
+    for w in warnings:
+        print(f"safety-companion: warning: {w}", file=sys.stderr)
+    cfg.param_writes = "signed"
+    return key
 
 
 def _rate(value: str) -> float | None:
@@ -154,13 +189,27 @@ def cmd_fly(args) -> int:
         link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
     except OSError as e:
         raise ValueError(f"--connect {args.connect}: {e}") from None
+    operator = None
+    if args.operator:
+        from mavlink_msgs.signing import key_from_file
+        key = key_from_file(args.signing_key)[0] if args.signing_key else None
+        try:      # the operator's identity, as a GCS (MAVProxy's 255/190)
+            operator = Link(args.operator, 255, 190, signing_key=key)
+        except OSError as e:
+            raise ValueError(f"--operator {args.operator}: {e}") from None
+    elif args.signing_key:
+        raise ValueError("--signing-key signs the --operator link: give --operator CONN too")
     with link:
         if not args.quiet:
             rate = "every telemetry tick" if args.rate_hz is None else f"{args.rate_hz:g} Hz of vehicle time"
             print(f"fly: {scn.name} ({profile.name} profile, {p.duration:g} s) on {args.connect} as "
                   f"{pilot.SYSTEM_ID}/{pilot.COMPONENT_ID}, target system {args.target_system}, "
                   f"answering {rate}", file=sys.stderr, flush=True)
-        return pilot.fly(p, link, quiet=args.quiet)
+        try:
+            return pilot.fly(p, link, quiet=args.quiet, operator=operator)
+        finally:
+            if operator is not None:
+                operator.close()
 
 
 def cmd_identify(args) -> int:
@@ -184,6 +233,16 @@ def cmd_identify(args) -> int:
         link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
     except OSError as e:
         raise ValueError(f"--connect {args.connect}: {e}") from None
+    operator = None
+    if args.operator:
+        from mavlink_msgs.signing import key_from_file
+        key = key_from_file(args.signing_key)[0] if args.signing_key else None
+        try:      # the operator's identity, as a GCS (MAVProxy's 255/190)
+            operator = Link(args.operator, 255, 190, signing_key=key)
+        except OSError as e:
+            raise ValueError(f"--operator {args.operator}: {e}") from None
+    elif args.signing_key:
+        raise ValueError("--signing-key signs the --operator link: give --operator CONN too")
     with link:
         if not args.quiet:
             print(f"identify: on {args.connect} as {pilot.SYSTEM_ID}/{pilot.COMPONENT_ID}, base profile {base.name!r}, "
@@ -292,6 +351,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "it (exit 3), on top of 6 sigma of the scenario's telemetry noise (default 0.05; inf: barriers "
                    "not judged, the ground still is)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
+    f.add_argument("--operator", metavar="CONN",
+                   help="the operator's link (a GCS link of the companion): the scenario's barrier parameter events "
+                        "go there, since the companion takes QS_* writes from the operator only")
+    f.add_argument("--signing-key", metavar="FILE", help="sign the --operator link with this key (as the companion's)")
     f.set_defaults(func=cmd_fly)
 
     i = sub.add_parser("identify", help="a vehicle profile from the autopilot's parameters and a short, bounded "
@@ -320,6 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gcs", action="append", help="GCS link, repeatable (default udpout:127.0.0.1:14550; 'none': no GCS)")
     r.add_argument("--config", help="companion config TOML ([companion] timeouts/allow, [[barrier]] tables)")
     r.add_argument("--scenario", help="take the barriers (and profile) from a scenario")
+    r.add_argument("--no-barriers", action="store_true",
+                   help="run with no barrier enabled (refused otherwise): commands pass the actuator limits only")
     r.add_argument("--profile", help="vehicle profile name or TOML (default: the scenario's, else paper)")
     r.add_argument("--lockstep-wait", type=float, help="s to wait for each tick's nominal (plant in lockstep)")
     r.add_argument("--noise-scale", type=float, default=1.0, help="scale on the profile's noise for the Kalman filter")
@@ -328,6 +393,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--tlog", help="write every frame received and sent (both directions) to this .tlog")
     r.add_argument("--records", help="write one CSV row per safe command (barrier h, margins, intervention, solve time)")
     r.add_argument("--quiet", action="store_true", help="no periodic counters on stderr")
+    # Trust (issue 13): who may change the barriers, and which vehicle.
+    r.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key: a passphrase (hashed as MAVProxy's 'signing key PASSPHRASE') or 64 hex "
+                        "digits; we sign what we send, and only signed GCS messages may write QS_* parameters")
+    r.add_argument("--allow-unsigned-params", action="store_true",
+                   help="without a key: let the GCS links write QS_* parameters unsigned (default: read-only)")
+    r.add_argument("--require-signed-commander", action="store_true",
+                   help="with --signing-key: drop every unsigned message from the commander")
+    r.add_argument("--vehicle-system", type=int, metavar="N",
+                   help="the vehicle's MAVLink system id (default: the first autopilot HEARTBEAT's)")
     r.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demo", help="fly the paper's experiments through plant, companion and pilot over UDP")
@@ -390,8 +465,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     # Ctrl-C raises KeyboardInterrupt even when started with SIGINT ignored (the background of a
     # non-interactive shell, as CI and supervisors start processes).
-    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         args = build_parser().parse_args(argv)
         return args.func(args)
     except (ProfileError, ValueError) as e:

@@ -17,6 +17,7 @@ import socket
 from dataclasses import dataclass, field
 
 from .dialect import mavlink, new_encoder
+from .signing import BAD_SIGNATURE, REPLAY, SIGNED, UNSIGNED, SignatureCheck, enable_outgoing
 
 MAX_UDP_PEERS = 16   # udpin answers at most this many distinct senders (newest kept)
 
@@ -26,6 +27,7 @@ class Received:
     msg: object          # a pymavlink message
     raw: bytes           # the exact bytes received (msg.get_msgbuf())
     addr: tuple | None   # the sender's address
+    signed: bool = False  # carries a good signature under the link's key (mavlink_msgs/signing.py)
 
 
 @dataclass
@@ -36,6 +38,10 @@ class LinkStats:
     unknown: int = 0         # well-framed messages of ids outside the dialect (PX4 sends EVENT, CURRENT_MODE, ...)
     truncated: int = 0       # a datagram that ended inside a frame
     send_errors: int = 0
+    foreign: int = 0         # datagrams from an address this link does not talk to (udpout, or locked udpin)
+    bad_signature: int = 0   # signed with another key, or altered
+    replayed: int = 0        # a good signature with an old timestamp
+    unsigned: int = 0        # unsigned frames dropped because the link requires signing
     rejections: list[str] = field(default_factory=list)   # newest reasons, for reporting
 
     def reject(self, reason: str) -> None:
@@ -73,7 +79,10 @@ def _reset_parser(p: mavlink.MAVLink) -> bool:
 class Link:
     """One MAVLink endpoint.  ``recv()`` returns everything pending; ``send()`` never blocks."""
 
-    def __init__(self, conn: str, system_id: int = 1, component_id: int = 1):
+    def __init__(self, conn: str, system_id: int = 1, component_id: int = 1, *, signing_key: bytes | None = None,
+                 require_signed: bool = False, link_id: int = 0):
+        """``signing_key``: frames we encode are signed, received signed frames are checked (bad and replayed
+        ones dropped and counted); ``require_signed``: unsigned frames are dropped too."""
         self.conn = conn
         self.kind, host, port = parse_connection(conn)
         self.encoder = new_encoder(system_id, component_id)
@@ -81,6 +90,11 @@ class Link:
         self.parser.robust_parsing = True
         self.stats = LinkStats()
         self.peers: list[tuple] = []          # where udpin replies go
+        self.locked: tuple | None = None      # the one address accepted (udpout: its peer; udpin: lock())
+        self.signatures = SignatureCheck(signing_key) if signing_key is not None else None
+        self.require_signed = require_signed and signing_key is not None
+        if signing_key is not None:
+            enable_outgoing(self.encoder, signing_key, link_id)
         self._listen: socket.socket | None = None
         self.sock: socket.socket | None = None
         if self.kind == "udpin":
@@ -90,7 +104,10 @@ class Link:
         elif self.kind == "udpout":
             self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self.sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
-            self.peers = [(host, port)]
+            # A udpout link talks to one address and hears only it: anyone else on the machine can send to
+            # our port (measured: a stranger's QS_LP_EN = 0 reached the companion that way).
+            self.peers = [(socket.gethostbyname(host), port)]
+            self.locked = self.peers[0]
         elif self.kind == "tcp":
             self.sock = socket.create_connection((host, port), timeout=5.0)
             self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -137,6 +154,10 @@ class Link:
                     break
                 addr = None
             self.stats.datagrams += 1
+            if self.locked is not None and addr != self.locked and not self.kind.startswith("tcp"):
+                self.stats.foreign += 1
+                self.stats.reject(f"datagram from {addr}: this link talks only to {self.locked}")
+                continue
             if self.kind == "udpin":
                 self._remember(addr)
             self._parse(data, addr, out, stream=self.kind.startswith("tcp"))
@@ -162,11 +183,34 @@ class Link:
                 self.stats.bad_data += 1
                 self.stats.reject(f"bad data from {addr}: {getattr(m, 'reason', None) or 'bad frame'}")
                 continue
+            raw = bytes(m.get_msgbuf())
+            signed = False
+            if self.signatures is not None:
+                verdict = self.signatures.check(raw)
+                if verdict in (BAD_SIGNATURE, REPLAY):
+                    if verdict == REPLAY:
+                        self.stats.replayed += 1
+                    else:
+                        self.stats.bad_signature += 1
+                    self.stats.reject(f"{m.get_type()} from {addr} ({m.get_srcSystem()}/{m.get_srcComponent()}): "
+                                      f"{verdict}")
+                    continue
+                if verdict == UNSIGNED and self.require_signed:
+                    self.stats.unsigned += 1
+                    self.stats.reject(f"unsigned {m.get_type()} from {addr}: this link requires signing")
+                    continue
+                signed = verdict == SIGNED
             self.stats.messages += 1
-            out.append(Received(m, bytes(m.get_msgbuf()), addr))
+            out.append(Received(m, raw, addr, signed))
         if not stream and _reset_parser(self.parser):
             self.stats.truncated += 1
             self.stats.reject(f"truncated frame from {addr}")
+
+    def lock(self, addr: tuple) -> None:
+        """From now on accept datagrams only from ``addr`` and send only to it (a udpin link that has learnt
+        its one peer, e.g. the vehicle from its first HEARTBEAT)."""
+        self.locked = addr
+        self.peers = [addr]
 
     def _remember(self, addr) -> None:
         if addr in self.peers:

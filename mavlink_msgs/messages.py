@@ -150,9 +150,19 @@ def command_ack(command: int, result: int, target_system: int = 0, target_compon
     return mavlink.MAVLink_command_ack_message(command, result, 0, 0, target_system, target_component)
 
 
+F32_MAX = 3.4028234663852886e38
+
+
+def f32(v: float) -> float:
+    """A value packed into a MAVLink float field: beyond float32's range pymavlink raises OverflowError
+    (measured: the companion died on one); NaN and ±inf pack as they are."""
+    v = float(v)
+    return v if not math.isfinite(v) or abs(v) <= F32_MAX else math.copysign(math.inf, v)
+
+
 def param_value(name: str, value: float, index: int, count: int,
                 param_type: int = mavlink.MAV_PARAM_TYPE_REAL32):
-    return mavlink.MAVLink_param_value_message(name.encode("ascii"), float(value), param_type, count, index)
+    return mavlink.MAVLink_param_value_message(name.encode("ascii"), f32(value), param_type, count, index)
 
 
 def param_id(msg) -> str:

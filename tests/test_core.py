@@ -55,7 +55,7 @@ def test_a_vehicle_reboot_restarts_the_estimator_within_one_telemetry_period():
 
 
 def test_telemetry_slightly_out_of_order_is_not_a_reboot():
-    core = CompanionCore(PROFILE, BarrierSet(PROFILE, ()), CoreConfig())
+    core = CompanionCore(PROFILE, BarrierSet(PROFILE, ()), CoreConfig(vehicle_system=1))
     now = 0.0
     for k in range(50):
         now += 0.004
@@ -182,13 +182,13 @@ def test_a_parameter_that_makes_the_law_adjust_says_so():
     """Enabling lateral position alone (no velocity, no tilt barrier) by PARAM_SET: the law adds the implied
     barriers and lowers the pole; the GCS is told each adjustment by STATUSTEXT, not only the banner."""
     from mavlink_msgs.dialect import mavlink as m
-    core = CompanionCore(PROFILE, BarrierSet(PROFILE), CoreConfig())
+    core = CompanionCore(PROFILE, BarrierSet(PROFILE), CoreConfig(param_writes="unsigned"))
     gcs = new_encoder(255, 190)
     msg = m.MAVLink_param_set_message(1, 191, b"QS_LP_EN", 1.0, m.MAV_PARAM_TYPE_REAL32)
     raw = msg.pack(gcs)
     out = []
     for parsed in PARSER.parse_buffer(raw) or []:
-        out += core.from_ground(parsed, raw, 0.0)
+        out += core.from_ground(parsed, raw, 0.0, role="gcs")
     assert texts(out)                                   # STATUSTEXT went to the ground ...
     notes = core.notes                                  # ... whole texts, before 50-character chunking
     adj = core.barriers.adjustments()

@@ -7,11 +7,15 @@ directly.  What it does (issue 4):
 
 * **Routing** like mavlink-router: vehicle → every ground endpoint, ground → vehicle, raw bytes
   unchanged (ids kept), except nominal SET_ATTITUDE_TARGET, which is *replaced* by the safe one.
-  Setpoints that would bypass the barriers (SET_POSITION_TARGET_*, SET_ACTUATOR_CONTROL_TARGET,
-  MANUAL_CONTROL, RC_CHANNELS_OVERRIDE) are refused unless configured through.
+  What the commander and the GCS may send is runtime/policy.py's table: setpoints that would bypass
+  the barriers are refused from both unless configured through; the commander's commands, modes,
+  missions, parameters and sensor inputs pass an allow-list; refusals are answered, said and counted.
+* **One vehicle**: the first autopilot HEARTBEAT (or ``vehicle_system``) binds the system; other
+  systems on the vehicle link are dropped and counted, and telemetry is read from its autopilot only.
 * **Its own component** (vehicle's sysid, component 191): HEARTBEAT as ONBOARD_CONTROLLER,
   STATUSTEXT on intervention start/stop, infeasibility and failsafes, NAMED_VALUE_FLOAT with each
-  active barrier's h, and the parameter protocol for every barrier setting.
+  active barrier's h, and the parameter protocol for every barrier setting (QS_*), answered by name
+  whatever component of the vehicle it addresses; written only by the operator (``param_writes``).
 * **Estimation**: ATTITUDE + LOCAL_POSITION_NED → Kalman filter (commands sent = known input).
 * **The safety loop at telemetry rate** (design §5): each telemetry tick is answered with one safe
   command from the newest nominal, certified on the estimate predicted to the vehicle time the
@@ -28,12 +32,12 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from mavlink_msgs.attitude import euler_to_quat
 from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
-from mavlink_msgs.messages import (RATES_IGNORE, AttitudeTarget, heartbeat, param_id, param_value,
-                                   statustext)
+from mavlink_msgs.messages import (RATES_IGNORE, AttitudeTarget, command_ack, f32, heartbeat, param_id,
+                                   param_value, statustext)
 from mavlink_msgs.profile import Profile
 
 from ..law.config import BarrierSet, KIND_CODES
@@ -43,11 +47,20 @@ from ..law.safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certi
 from ..law.state import Model, VehicleState
 from ..law.thrust import thrust_command, thrust_force
 from .clock import VehicleClock
+from .policy import BYPASS_SETPOINTS, COMMANDER, GCS, REFUSE, Verdict, VehicleView, command_verdict, message_verdict
+from .policy import mode_verdict
 
 VEHICLE, GROUND = "vehicle", "ground"
-BYPASS_SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
-                    "SET_ACTUATOR_CONTROL_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE")
 PARAM_MSGS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
+MISSION_UPLOADS = ("MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_CLEAR_ALL",
+                   "MISSION_WRITE_PARTIAL_LIST")
+# Who may write the barrier parameters (QS_*): nobody ("none", the default without a key), the GCS links
+# unsigned ("unsigned": --allow-unsigned-params), or only messages signed with the key ("signed").
+PARAM_WRITES = ("none", "unsigned", "signed")
+LANDED_FRESH = 3.0           # s: an EXTENDED_SYS_STATE landed state older than this is not used
+AIRBORNE_HEIGHT = 0.3        # m above the local origin, or
+AIRBORNE_SPEED = 0.3         # m/s: without a landed state the vehicle counts as airborne beyond either
+FTP_QUIET = 1.0              # s after the vehicle's last MAVLink FTP frame: a parameter download has ended
 NAMED_VALUE_PERIOD = 0.25    # s: barrier h at 4 Hz ("a few Hz")
 HEARTBEAT_PERIOD = 1.0
 INTERVENE_QUIET = 0.5        # s without intervening before "stopped intervening" is said
@@ -106,6 +119,7 @@ class Out:
     to: str                  # VEHICLE | GROUND
     raw: bytes | None = None
     msg: object | None = None
+    component: int | None = None   # our messages' source component (None: ours, 191)
 
 
 @dataclass
@@ -126,6 +140,11 @@ class CoreCounters:
     param_lists_ignored: int = 0  # PARAM_REQUEST_LISTs within PARAM_LIST_GAP of the last answered one
     time_resets: int = 0         # the vehicle's clock went back (a reboot): estimator restarted
     timing_holds: int = 0        # episodes of telemetry later than the loop covers (braking hold)
+    foreign_system: int = 0      # vehicle-link messages from a system other than the bound vehicle
+    refused: dict = field(default_factory=dict)   # policy refusals by what was refused ("MAV_CMD_DO_REPOSITION")
+
+    def refusals(self) -> int:
+        return sum(self.refused.values())
 
 
 @dataclass
@@ -133,9 +152,11 @@ class CoreConfig:
     cmd_timeout: float = 0.5         # s of vehicle time without a nominal → braking hold
     tlm_timeout: float = 0.5         # s of wall time without telemetry → blind level hold
     lockstep_wait: float = 0.0       # s of wall time to wait for a tick's nominal (0: not lockstep)
-    allow: tuple[str, ...] = ()      # bypass setpoints let through (names from BYPASS_SETPOINTS)
+    allow: tuple[str, ...] = ()      # refused messages / MAV_CMD names let through (policy.py)
     est_k: float = EST_K_DEFAULT     # barriers enforced k·σ of the estimate inside their limits (QS_EST_K)
     set_guid_options: bool = False   # ArduPilot: set GUID_OPTIONS bit 3 ourselves instead of only checking it
+    vehicle_system: int | None = None  # the vehicle's system id (None: the first autopilot HEARTBEAT's)
+    param_writes: str = "none"       # PARAM_WRITES: who may write QS_*
 
 
 class CompanionCore:
@@ -158,7 +179,13 @@ class CompanionCore:
         self._answered_tick: float | None = None   # the telemetry tick the last safe command answered
         self._newest_stamp: float | None = None   # the newest telemetry time_boot_ms (s)
         self.counters = CoreCounters()
-        self.system_id = 1                    # learnt from the autopilot's HEARTBEAT
+        self.system_id = self.cfg.vehicle_system or 1   # bound: the configured one, or the first autopilot's
+        self.bound = self.cfg.vehicle_system is not None
+        self.armed = False
+        self._landed: tuple[int, float] | None = None   # (EXTENDED_SYS_STATE landed_state, wall time)
+        self._vehicle_param_count: int | None = None    # from the vehicle's PARAM_VALUEs
+        self._announce_due = False          # announce QS_* as the vehicle's (component 1) once its count is known
+        self._last_ftp: float | None = None  # wall time of the vehicle's newest MAVLink FTP frame
         self.autopilot: int | None = None
         # Vehicle dialect, from the autopilot's HEARTBEAT: "px4" | "ardupilot" | "generic".  ArduCopter
         # reads SET_ATTITUDE_TARGET.thrust as a climb-rate demand unless GUID_OPTIONS bit 3 makes it
@@ -248,13 +275,51 @@ class CompanionCore:
         tc = getattr(msg, "target_component", None)
         return getattr(msg, "target_system", None) in (0, self.system_id) and tc == COMP_ONBOARD_COMPUTER
 
+    def _for_vehicle(self, msg) -> bool:
+        """Addressed to the bound vehicle's system (or broadcast, or not addressed at all)."""
+        return getattr(msg, "target_system", 0) in (0, self.system_id)
+
+    def vehicle_view(self, now: float) -> VehicleView:
+        """What the policy needs to know: dialect, armed, airborne (a fresh EXTENDED_SYS_STATE, else the
+        estimate: above AIRBORNE_HEIGHT or faster than AIRBORNE_SPEED; None without either)."""
+        airborne = None
+        if self._landed is not None and now - self._landed[1] < LANDED_FRESH and self._landed[0]:
+            airborne = self._landed[0] != mavlink.MAV_LANDED_STATE_ON_GROUND
+        elif self.estimator.ready:
+            st = self.estimator.state()
+            airborne = -st.pos[2] > AIRBORNE_HEIGHT or math.sqrt(sum(v * v for v in st.vel)) > AIRBORNE_SPEED
+        return VehicleView(self.dialect, self.armed, airborne)
+
     # -- from the vehicle ----------------------------------------------------------------------
     def from_vehicle(self, msg, raw: bytes, now: float) -> list[Out]:
-        out = [Out(GROUND, raw=raw)]
-        self.counters.to_ground += 1
         mtype = msg.get_type()
-        if mtype == "HEARTBEAT" and msg.get_srcComponent() == COMP_AUTOPILOT:
-            self.system_id = msg.get_srcSystem()
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        autopilot_hb = (mtype == "HEARTBEAT" and comp == COMP_AUTOPILOT
+                        and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID)
+        bind = []
+        if not self.bound and autopilot_hb:
+            # One vehicle: the first autopilot bound stays bound (measured: a spoofed system 2 HEARTBEAT at
+            # 20 Hz re-targeted every command to system 2, and fake telemetry steered the filter).
+            self.bound, self.system_id = True, src
+            bind = self._say(mavlink.MAV_SEVERITY_INFO, f"bound to vehicle system {src}")
+        if self.bound and src != self.system_id:
+            self.counters.foreign_system += 1
+            return self._say(mavlink.MAV_SEVERITY_WARNING, f"dropped {mtype} from system {src} on the vehicle link: "
+                             f"bound to system {self.system_id}", key="foreign", now=now)
+        out = [Out(GROUND, raw=raw)] + bind
+        self.counters.to_ground += 1
+        if not self.bound or (comp != COMP_AUTOPILOT and mtype != "FILE_TRANSFER_PROTOCOL"):
+            return out                       # forwarded; the filter reads only the bound autopilot
+        if mtype == "EXTENDED_SYS_STATE":
+            self._landed = (msg.landed_state, now)
+        if mtype == "FILE_TRANSFER_PROTOCOL":
+            self._last_ftp = now             # a GCS downloading the vehicle's parameters by MAVLink FTP
+        if mtype == "PARAM_VALUE":
+            self._vehicle_param_count = msg.param_count
+            if self._announce_due:
+                out += self._announce()
+        if autopilot_hb:
+            self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             self._on_vehicle_mode(msg)
             if msg.autopilot != self.autopilot:
                 self.autopilot = msg.autopilot
@@ -558,31 +623,72 @@ class CompanionCore:
         return out
 
     # -- from the ground (commander, GCS) ------------------------------------------------------
-    def from_ground(self, msg, raw: bytes, now: float) -> list[Out]:
+    def from_ground(self, msg, raw: bytes, now: float, role: str = COMMANDER, signed: bool = False) -> list[Out]:
+        """A message from a ground link: ``role`` COMMANDER (the untrusted offboard app; the default) or GCS (the
+        operator); ``signed``: it carried a good signature under our key (mavlink_msgs/signing.py)."""
         mtype = msg.get_type()
+        if mtype in PARAM_MSGS and self._params_ours(msg):
+            return self._on_param(msg, now, role, signed)
+        if mtype in ("COMMAND_LONG", "COMMAND_INT", "SETUP_SIGNING") and self._ours(msg):
+            if mtype == "SETUP_SIGNING":       # our key comes from --signing-key, never over a link
+                return self._refuse(msg, Verdict(REFUSE, "the companion's key is set with --signing-key only",
+                                                 mtype), role, now)
+            return [Out(GROUND, msg=command_ack(msg.command, mavlink.MAV_RESULT_UNSUPPORTED,
+                                                msg.get_srcSystem(), msg.get_srcComponent()))]
+        if role == COMMANDER and not self._for_vehicle(msg):
+            self.counters.wrong_target += 1     # one vehicle: the commander talks to it and nobody else
+            return self._refuse(msg, Verdict(REFUSE, f"addressed to system {msg.target_system}, not the vehicle "
+                                             f"({self.system_id})", "wrong target"), role, now)
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            v = command_verdict(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
+                                              msg.param6, msg.param7), role, self.vehicle_view(now), mavlink,
+                                self.cfg.allow)
+        elif mtype == "SET_MODE" and role == COMMANDER and "SET_MODE" not in self.cfg.allow:
+            v = mode_verdict(self.dialect, msg.base_mode, msg.custom_mode)
+        else:
+            v = message_verdict(mtype, role, self.cfg.allow)
+        if v.action == REFUSE:
+            return self._refuse(msg, v, role, now)
         if mtype == "SET_ATTITUDE_TARGET":
             return self._on_setpoint(msg, now)
-        if mtype in BYPASS_SETPOINTS and mtype not in self.cfg.allow:
-            self.counters.refused_bypass += 1
-            return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {mtype}: it would bypass the barriers",
-                             key=mtype, now=now)
-        if mtype in PARAM_MSGS and self._ours(msg):
-            return self._on_param(msg, now)
-        if mtype in ("COMMAND_LONG", "COMMAND_INT") and self._ours(msg):
-            ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0,
-                                                      msg.get_srcSystem(), msg.get_srcComponent())
-            return [Out(GROUND, msg=ack)]
         out = [Out(VEHICLE, raw=raw)]
         self.counters.to_vehicle += 1
-        if mtype == "PARAM_REQUEST_LIST" and getattr(msg, "target_component", None) == 0:
-            out += self._on_param(msg, now)     # broadcast: the vehicle answers, and so do we
+        if mtype == "PARAM_REQUEST_LIST":
+            out += self._on_param(msg, now, role, signed)  # the vehicle answers its own, we add ours
+        return out
+
+    def _refuse(self, msg, v: Verdict, role: str, now: float) -> list[Out]:
+        """Not forwarded: answered as its protocol answers a refusal, said (once a second per kind), counted."""
+        mtype = msg.get_type()
+        key = v.key or mtype
+        self.counters.refused[key] = self.counters.refused.get(key, 0) + 1
+        if mtype in BYPASS_SETPOINTS:
+            self.counters.refused_bypass += 1
+        who = f"{role} {msg.get_srcSystem()}/{msg.get_srcComponent()}"
+        out = self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {key} from the {who}: {v.reason}",
+                        key=f"refused {key}", now=now)
+        # The answer comes from the component addressed (the vehicle's, 1, when it was 0 or 1): the sender's
+        # command or upload protocol then ends at once with DENIED instead of retrying into a timeout.
+        tc = getattr(msg, "target_component", 0)
+        comp = COMP_AUTOPILOT if tc in (0, COMP_AUTOPILOT) else COMP_ONBOARD_COMPUTER
+        ss, sc = msg.get_srcSystem(), msg.get_srcComponent()
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            out.append(Out(GROUND, msg=command_ack(msg.command, mavlink.MAV_RESULT_DENIED, ss, sc), component=comp))
+        elif mtype in MISSION_UPLOADS:
+            out.append(Out(GROUND, component=comp, msg=mavlink.MAVLink_mission_ack_message(
+                ss, sc, mavlink.MAV_MISSION_DENIED, getattr(msg, "mission_type", 0))))
+        elif mtype == "PARAM_SET" and self._for_vehicle(msg):
+            # PARAM_VALUE with the value in force: the vehicle's own answer to a read of that name.
+            out.append(Out(VEHICLE, msg=mavlink.MAVLink_param_request_read_message(
+                self.system_id, msg.target_component or COMP_AUTOPILOT, param_id(msg).encode(), -1)))
         return out
 
     def _on_setpoint(self, msg, now: float) -> list[Out]:
-        if msg.target_system not in (self.system_id, 0):
+        if msg.target_system not in (self.system_id, 0) or msg.target_component not in (0, COMP_AUTOPILOT):
             self.counters.wrong_target += 1
             return self._say(mavlink.MAV_SEVERITY_WARNING,
-                             f"refused SET_ATTITUDE_TARGET for system {msg.target_system}", key="target", now=now)
+                             f"refused SET_ATTITUDE_TARGET for {msg.target_system}/{msg.target_component}: the "
+                             f"vehicle is {self.system_id}/{COMP_AUTOPILOT}", key="target", now=now)
         sp = AttitudeTarget.from_msg(msg)
         why = sp.validate(all_or_no_rates=self.dialect == "ardupilot")
         if why is None and self.thrust_ok is not True:
@@ -615,10 +721,54 @@ class CompanionCore:
             return []
         return self._decide(now)
 
-    def _on_param(self, msg, now: float) -> list[Out]:
+    def _params_ours(self, msg) -> bool:
+        """A parameter message the companion answers itself: QS_* by name whatever component of the vehicle it
+        addresses (MAVProxy with its defaults addresses the autopilot, measured: "Unable to find parameter"), and
+        everything addressed to our component."""
+        if not self._for_vehicle(msg):
+            return False
+        mtype, tc = msg.get_type(), msg.target_component
+        if mtype == "PARAM_REQUEST_LIST" or (mtype == "PARAM_REQUEST_READ" and msg.param_index >= 0):
+            return tc == COMP_ONBOARD_COMPUTER
+        return tc == COMP_ONBOARD_COMPUTER or param_id(msg).startswith("QS_")
+
+    def _param_out(self, name: str, comp: int) -> Out:
+        """PARAM_VALUE of one of ours: from our component with its index in our list, or, answering for the
+        vehicle's component, unindexed (65535) with the vehicle's count so a GCS's bookkeeping of the vehicle's
+        list is untouched."""
+        names = self.param_names()
+        if comp == COMP_ONBOARD_COMPUTER:
+            return Out(GROUND, msg=param_value(name, self.get_param(name), names.index(name), len(names)))
+        count = self._vehicle_param_count if self._vehicle_param_count is not None else len(names)
+        return Out(GROUND, msg=param_value(name, self.get_param(name), 65535, count), component=comp)
+
+    def _announce(self) -> list[Out]:
+        """Our parameters as the vehicle's (component 1), after a GCS downloaded the vehicle's list (classic or
+        MAVLink FTP): a GCS that keeps parameters per component then finds QS_* where it looks."""
+        self._announce_due = False
+        return [self._param_out(n, COMP_AUTOPILOT) for n in self.param_names()]
+
+    def _qs_write_refusal(self, role: str, signed: bool) -> str | None:
+        if role != GCS:
+            return "the barrier parameters are the operator's: write them from a GCS link"
+        if self.cfg.param_writes == "signed" and not signed:
+            return "unsigned: with a signing key only signed writes change the barriers"
+        if self.cfg.param_writes == "none":
+            return ("read-only: start the companion with --signing-key FILE (signed writes) "
+                    "or --allow-unsigned-params")
+        return None
+
+    def _on_param(self, msg, now: float, role: str = GCS, signed: bool = False) -> list[Out]:
         names = self.param_names()
         mtype = msg.get_type()
+        comp = COMP_ONBOARD_COMPUTER if msg.target_component == COMP_ONBOARD_COMPUTER else COMP_AUTOPILOT
         if mtype == "PARAM_REQUEST_LIST":
+            if msg.target_component != COMP_ONBOARD_COMPUTER:
+                # Addressed to the vehicle (forwarded by from_ground): once its PARAM_VALUEs tell its count,
+                # ours follow as its component's.
+                self._announce_due = True
+                if msg.target_component != 0:
+                    return []
             # One whole list per PARAM_LIST_GAP: each request costs ~50 PARAM_VALUEs to every ground endpoint,
             # so a flood of them would starve the loop (a GCS that missed some asks for them by READ).
             if now - self._last_param_list < PARAM_LIST_GAP:
@@ -630,12 +780,21 @@ class CompanionCore:
             name = param_id(msg) if msg.param_index < 0 else (
                 names[msg.param_index] if 0 <= msg.param_index < len(names) else "")
             if name not in names:
-                return self._say(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name or msg.param_index!r}")
-            return [Out(GROUND, msg=param_value(name, self.get_param(name), names.index(name), len(names)))]
+                return self._say(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name or msg.param_index!r}",
+                                 key="no parameter", now=now)
+            return [self._param_out(name, comp)]
         name = param_id(msg)            # PARAM_SET
         if name not in names:
             self.counters.params_refused += 1
-            return self._say(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name!r}")
+            return self._say(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name!r}", key="no parameter", now=now)
+        why = self._qs_write_refusal(role, signed)
+        if why is not None:
+            self.counters.params_refused += 1
+            key = f"PARAM_SET {name}"
+            self.counters.refused[key] = self.counters.refused.get(key, 0) + 1
+            who = f"{role} {msg.get_srcSystem()}/{msg.get_srcComponent()}"
+            return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {key} from the {who}: {why}",
+                             key="refused param", now=now) + [self._param_out(name, comp)]
         before = self.barriers.adjustments()
         why = self.set_param(name, float(msg.param_value))
         out = []
@@ -648,7 +807,7 @@ class CompanionCore:
                 if note not in before:       # what the new configuration makes the law enforce beyond it
                     out += self._say(mavlink.MAV_SEVERITY_NOTICE, f"adjusted: {note}")
         # The protocol answers a PARAM_SET with the value now in force (the old one if refused).
-        return out + [Out(GROUND, msg=param_value(name, self.get_param(name), names.index(name), len(names)))]
+        return out + [self._param_out(name, comp)]
 
     # -- periodic --------------------------------------------------------------------------------
     def _watch_rate(self, now: float) -> list[Out]:
@@ -683,6 +842,14 @@ class CompanionCore:
     def tick(self, now: float) -> list[Out]:
         """Call often (every loop turn): heartbeats, barrier values, lockstep deadline, telemetry failsafe."""
         out: list[Out] = self._watch_rate(now) if self.engaged else []
+        if self._last_ftp is not None and now - self._last_ftp > FTP_QUIET:
+            self._last_ftp = None            # a MAVLink FTP exchange (a GCS's parameter download) has ended
+            if self._vehicle_param_count is not None:
+                out += self._announce()
+            else:                            # its count first: the vehicle's answer to one read carries it
+                self._announce_due = True
+                out.append(Out(VEHICLE, msg=mavlink.MAVLink_param_request_read_message(
+                    self.system_id, COMP_AUTOPILOT, b"", 0)))
         if self._failsafe_want and now >= self._next_failsafe:
             self._next_failsafe = now + FAILSAFE_RETRY
             self._failsafe_tries += 1
@@ -705,7 +872,7 @@ class CompanionCore:
             ms = int(round(self.last_record.t * 1000)) & 0xFFFFFFFF
             for b in self.last_record.barriers:
                 out.append(Out(GROUND, msg=mavlink.MAVLink_named_value_float_message(
-                    ms, f"QS_h_{KIND_CODES[b.kind]}".encode(), float(b.h))))
+                    ms, f"QS_h_{KIND_CODES[b.kind]}".encode(), f32(b.h))))
         if self._pending_tick is not None and now >= self._pending_deadline:
             out += self._answer(now)
         if (self.engaged and self._last_tlm_wall is not None

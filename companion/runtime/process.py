@@ -20,6 +20,7 @@ Config file (``--config FILE``, TOML; strict)::
 """
 from __future__ import annotations
 
+import struct
 import sys
 import time
 import tomllib
@@ -34,6 +35,7 @@ from mavlink_msgs.tlog import TlogWriter
 
 from ..law.config import KIND_CODES, BarrierSet
 from .core import BYPASS_SETPOINTS, GROUND, STATUSTEXT_MIN_GAP, VEHICLE, CompanionCore, CoreConfig
+from .policy import COMMANDER, GCS
 
 DEFAULT_VEHICLE = "udpout:127.0.0.1:14560"     # the bundled plant's default (udpin:127.0.0.1:14560)
 DEFAULT_COMMANDER = "udpout:127.0.0.1:14540"   # like PX4 SITL: MAVSDK listens on 14540
@@ -43,10 +45,14 @@ REPORT_PERIOD = 5.0
 # most GROUND_BATCH datagrams (the rest wait for the next turn, or the kernel drops them).  Draining a
 # 50,000-datagram flood on a ground socket in one turn stalled the loop 857 ms: a false "telemetry silent".
 GROUND_BATCH = 64
+BAD_INPUT_KINDS = ("bad_data", "truncated", "unknown", "foreign", "bad_signature", "replayed", "unsigned")
 
 
 def load_config(path: str | None) -> tuple[CoreConfig, tuple]:
-    """(core config, barrier configs) from a config file; defaults without one."""
+    """(core config, barrier configs) from a config file; defaults without one.  Every ProfileError
+    names the file and the key (``cfg.toml [companion].cmd_timeout: must be > 0, got -1``)."""
+    from mavlink_msgs.scenario import parse_barriers
+
     if path is None:
         return CoreConfig(), ()
     p = Path(path)
@@ -58,40 +64,54 @@ def load_config(path: str | None) -> tuple[CoreConfig, tuple]:
         raise ProfileError(f"{path}: not valid TOML: {e}") from None
     check_keys(path, data, set(), {"companion", "barrier"})
     c = data.get("companion", {})
-    check_keys(f"{path} [companion]", c, set(), {"cmd_timeout", "tlm_timeout", "lockstep_wait", "allow"})
+    w = f"{path} [companion]"
+    check_keys(w, c, set(), {"cmd_timeout", "tlm_timeout", "lockstep_wait", "allow"})
     allow = c.get("allow", [])
     if not isinstance(allow, list) or any(a not in BYPASS_SETPOINTS for a in allow):
-        raise ProfileError(f"{path} [companion].allow: expected names from {list(BYPASS_SETPOINTS)}, got {allow!r}")
-    cfg = CoreConfig(_num("cmd_timeout", c.get("cmd_timeout", 0.5), positive=True),
-                     _num("tlm_timeout", c.get("tlm_timeout", 0.5), positive=True),
-                     _num("lockstep_wait", c.get("lockstep_wait", 0.0), nonneg=True), tuple(allow))
-    barriers = tuple(_barrier(i, b, path) for i, b in enumerate(data.get("barrier", [])))
-    return cfg, barriers
+        raise ProfileError(f"{w}.allow: expected names from {list(BYPASS_SETPOINTS)}, got {allow!r}")
+    cfg = CoreConfig(_num(f"{w}.cmd_timeout", c.get("cmd_timeout", 0.5), positive=True),
+                     _num(f"{w}.tlm_timeout", c.get("tlm_timeout", 0.5), positive=True),
+                     _num(f"{w}.lockstep_wait", c.get("lockstep_wait", 0.0), nonneg=True), tuple(allow))
+    return cfg, parse_barriers(data.get("barrier", []), path)
 
 
 class CompanionProcess:
     def __init__(self, core: CompanionCore, vehicle: str, commander: str, gcs: list[str], *, log=print,
-                 tlog: str | None = None, records: str | None = None):
+                 tlog: str | None = None, records: str | None = None, signing_key: bytes | None = None,
+                 require_signed_commander: bool = False):
         self.core = core
         core.defer = True           # one decision per wake-up, after every link is drained (core.decide)
         # Every frame the companion receives or sends, both directions, as MAVProxy's .tlog does.
         self.tlog = TlogWriter(tlog) if tlog else None
         self.records = RecordLog(records) if records else None
         sid = core.system_id
-        self.vehicle = Link(vehicle, sid, COMP_ONBOARD_COMPUTER)
-        self.ground = [Link(c, sid, COMP_ONBOARD_COMPUTER) for c in [commander, *gcs]]
+        # With a key every link checks the signatures it receives (bad or replayed frames are dropped and
+        # counted) and everything we send is signed: one encoder, one sequence and one signing timestamp.
+        self.vehicle = Link(vehicle, sid, COMP_ONBOARD_COMPUTER, signing_key=signing_key, link_id=0)
+        self.ground = [Link(c, sid, COMP_ONBOARD_COMPUTER, signing_key=signing_key, link_id=i + 1,
+                            require_signed=require_signed_commander and i == 0)
+                       for i, c in enumerate([commander, *gcs])]
+        self.roles = [COMMANDER] + [GCS] * len(gcs)   # the first ground link is the commander's
         self.encoder = self.vehicle.encoder        # one sequence for all our own messages
         self.log = log
         self._next_report = 0.0
-        self._bad_said = {"bad_data": 0, "truncated": 0, "unknown": 0}
+        self._bad_said = dict.fromkeys(BAD_INPUT_KINDS, 0)
         self._next_bad_say = 0.0
+        self.encode_errors = 0
         self.running = True
 
     def dispatch(self, outs) -> None:
         for o in outs:
             if o.msg is not None:
                 self.encoder.srcSystem = self.core.system_id
-                data = self.vehicle.encode(o.msg)       # advances our one sequence number
+                self.encoder.srcComponent = o.component or COMP_ONBOARD_COMPUTER
+                try:
+                    data = self.vehicle.encode(o.msg)   # advances our one sequence number
+                except (struct.error, OverflowError, ValueError) as e:
+                    # Nothing we send may crash us: say what could not be packed and go on.
+                    self.encode_errors += 1
+                    self.log(f"[companion] could not encode {o.msg.get_type()}: {e}", file=sys.stderr)
+                    continue
             else:
                 data = o.raw
             if self.tlog and o.msg is not None:
@@ -111,11 +131,14 @@ class CompanionProcess:
             if tlog:
                 tlog.write(r.raw)
             self.dispatch(self.core.from_vehicle(r.msg, r.raw, now))
-        for g in self.ground:
+            if self.vehicle.locked is None and self.core.bound and r.msg.get_type() == "HEARTBEAT" \
+                    and r.msg.get_srcSystem() == self.core.system_id and r.addr is not None:
+                self.vehicle.lock(r.addr)       # a udpin vehicle link: from now on only the vehicle's address
+        for g, role in zip(self.ground, self.roles):
             for r in g.recv(GROUND_BATCH):
                 if tlog:
                     tlog.write(r.raw)
-                self.dispatch(self.core.from_ground(r.msg, r.raw, now))
+                self.dispatch(self.core.from_ground(r.msg, r.raw, now, role, r.signed))
         self.dispatch(self.core.decide(time.monotonic()))
         self.dispatch(self.core.tick(time.monotonic()))
         self._say_bad_input(now)
@@ -140,22 +163,20 @@ class CompanionProcess:
         if b != self._bad_said:
             self._bad_said = b
             self._next_bad_say = now + STATUSTEXT_MIN_GAP
-            self.dispatch(self.core._say(mavlink.MAV_SEVERITY_WARNING,
-                                         f"input: bad data {b['bad_data']}, truncated {b['truncated']}, "
-                                         f"unknown ids {b['unknown']}"))
+            self.dispatch(self.core._say(mavlink.MAV_SEVERITY_WARNING, "input dropped: " + _bad_text(b)))
 
     def bad_input(self) -> dict[str, int]:
         links = [self.vehicle, *self.ground]
-        return {"bad_data": sum(l.stats.bad_data for l in links), "truncated": sum(l.stats.truncated for l in links),
-                "unknown": sum(l.stats.unknown for l in links)}
+        return {k: sum(getattr(l.stats, k) for l in links)
+                for k in BAD_INPUT_KINDS}
 
     def report(self) -> None:
         c = self.core.counters
         b = self.bad_input()
         self.log(f"[companion] safe sent {c.safe_sent}, nominal {c.nominal}, intervened {c.intervened}, "
                  f"infeasible {c.infeasible}, holds {c.holds}/{c.blind_holds} blind, refused: bypass "
-                 f"{c.refused_bypass} setpoint {c.refused_setpoint} target {c.wrong_target}, "
-                 f"bad data {b['bad_data']} truncated {b['truncated']} unknown ids {b['unknown']}", file=sys.stderr)
+                 f"{c.refused_bypass} setpoint {c.refused_setpoint} target {c.wrong_target} policy "
+                 f"{c.refusals()} foreign system {c.foreign_system}; dropped: {_bad_text(b)}", file=sys.stderr)
 
     def run(self) -> None:
         try:
@@ -169,6 +190,11 @@ class CompanionProcess:
                 self.tlog.close()
             if self.records:
                 self.records.close()
+
+
+def _bad_text(b: dict[str, int]) -> str:
+    return (f"bad data {b['bad_data']}, truncated {b['truncated']}, unknown ids {b['unknown']}, foreign address "
+            f"{b['foreign']}, bad signature {b['bad_signature']}, replayed {b['replayed']}, unsigned {b['unsigned']}")
 
 
 class RecordLog:
@@ -216,6 +242,14 @@ def banner(core: CompanionCore, vehicle: str, commander: str, gcs: list[str]) ->
     lines.append(f"  failsafes: commander silent > {cfg.cmd_timeout:g} s -> braking hold; "
                  f"telemetry silent > {cfg.tlm_timeout:g} s -> blind level hold")
     lines.append("  refused setpoints: " + ", ".join(s for s in BYPASS_SETPOINTS if s not in cfg.allow))
+    lines.append("  barrier parameters (QS_*): " + {
+        "none": "read-only (no --signing-key; --allow-unsigned-params lets the GCS links write them unsigned)",
+        "unsigned": "written by the GCS links, UNSIGNED (--allow-unsigned-params): anyone who can reach them can",
+        "signed": "written only by signed GCS messages (--signing-key); everything we send is signed"}[cfg.param_writes])
+    lines.append("  commander: allow-list (arm, take-off, the guarded mode, land, return; reads); "
+                 + (f"also allowed: {', '.join(cfg.allow)}" if cfg.allow else "nothing else allowed"))
+    lines.append(f"  vehicle system: {cfg.vehicle_system} (--vehicle-system)" if cfg.vehicle_system else
+                 "  vehicle system: the first autopilot HEARTBEAT's, then only it")
     if cfg.lockstep_wait:
         lines.append(f"  lockstep: waiting up to {cfg.lockstep_wait:g} s for each tick's nominal")
     return "\n".join(lines)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import secrets
 import signal
 import socket
 import subprocess
@@ -121,15 +122,25 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     text = src.read_text() if src else _builtin_text(scn.name)
     (run / "scenario.toml").write_text(text)
     py = sys.executable
-    pv, pc = free_port(), free_port()
+    pv, pc, pg = free_port(), free_port(), free_port()
     scen = str(run / "scenario.toml")
+    # The operator's link is signed: the scenario's barrier events go as signed PARAM_SETs from the pilot's
+    # operator link (a GCS link of the companion), the way an operator changes the barriers in flight.
+    key = run / "signing.key"
+    key.write_text(secrets.token_hex(16) + "\n")
+    key.chmod(0o600)
     plant = [py, "-m", "plant", "--scenario", scen, "--connect", f"udpin:127.0.0.1:{pv}",
              "--truth-log", str(run / "truth.csv"), "--duration", f"{scn.duration + 30:g}"]
     comp = [py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{pv}",
-            "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", "none", "--scenario", scen,
+            "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", f"udpout:127.0.0.1:{pg}", "--signing-key", str(key),
+            "--scenario", scen,
             "--tlog", str(run / "flight.tlog"), "--records", str(run / "records.csv"), "--quiet"]
+    if not any(b.enabled for b in scn.barriers):
+        comp.append("--no-barriers")     # a flight with none (hover, a campaign draw): run refuses it otherwise
     fly = [py, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}" if companion else f"udpout:127.0.0.1:{pv}",
            "--scenario", scen, "--clock", "vehicle", "--quiet"]
+    if companion:
+        fly += ["--operator", f"udpin:127.0.0.1:{pg}", "--signing-key", str(key)]
     if duration is not None:
         fly += ["--duration", f"{duration:g}"]
     if rate_hz is not None:

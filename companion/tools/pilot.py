@@ -68,6 +68,7 @@ from dataclasses import dataclass
 from mavlink_msgs.attitude import euler_to_quat, euler_to_rotmat
 from mavlink_msgs.dialect import (ARDUCOPTER_MODE_GUIDED, COMP_ONBOARD_COMPUTER, PX4_MAIN_MODE_OFFBOARD,
                                   mavlink)
+from mavlink_msgs.link import wait_any
 from mavlink_msgs.messages import AttitudeTarget, heartbeat, nonfinite_fields, param_id
 from mavlink_msgs.profile import Profile
 from mavlink_msgs.scenario import Scenario
@@ -892,19 +893,24 @@ class Pilot:
                            "  |e| {:.3f} m".format(self.t, *s.pos, *r_d, err))
 
 
-def drive(pilot: Pilot, link, flush) -> bool:
+def drive(pilot: Pilot, link, flush, operator=None) -> bool:
     """Feed ``pilot`` (a :class:`Pilot`, or one built on it) what ``link`` receives and send what it
-    returns, until it finishes; ``flush()`` after each turn.  False if interrupted (Ctrl-C)."""
+    returns, until it finishes; ``flush()`` after each turn.  False if interrupted (Ctrl-C).
+    ``operator``: a second link, the operator's (a GCS link of the companion): the scenario's barrier
+    parameter events go there, since the companion takes QS_* writes from the operator only."""
+    links = [link] if operator is None else [link, operator]
     try:
         while not pilot.finished:
             now = time.monotonic()
-            for rx in link.recv():
-                pilot.handle(rx.msg, now)
+            for lk in links:
+                for rx in lk.recv():
+                    pilot.handle(rx.msg, now)
             for m in pilot.poll(time.monotonic()):
-                link.send(m)
+                to_companion = m.get_type() == "PARAM_SET" and m.target_component == COMP_ONBOARD_COMPUTER
+                (operator if operator is not None and to_companion else link).send(m)
             flush()
             if not pilot.finished:
-                link.wait(0.05)
+                wait_any(links, 0.05)
     except KeyboardInterrupt:
         flush()
         return False
@@ -912,15 +918,16 @@ def drive(pilot: Pilot, link, flush) -> bool:
     return True
 
 
-def fly(pilot: Pilot, link, *, out=sys.stdout, err=sys.stderr, quiet: bool = False) -> int:
-    """Run ``pilot`` over ``link`` (owned by the caller) until it finishes; the exit status."""
+def fly(pilot: Pilot, link, *, out=sys.stdout, err=sys.stderr, quiet: bool = False, operator=None) -> int:
+    """Run ``pilot`` over ``link`` (and ``operator``, see :func:`drive`; both owned by the caller) until it
+    finishes; the exit status."""
     def flush():
         for kind, text in pilot.pop_notes():
             if kind == "warn":
                 print(f"fly: warning: {text}", file=err, flush=True)
             elif not quiet:
                 print(text if kind == "progress" else f"fly: {text}", file=err, flush=True)
-    if not drive(pilot, link, flush):
+    if not drive(pilot, link, flush, operator):
         print(f"\nfly: interrupted\n{pilot.summary()}", file=err, flush=True)
         return 130
     if pilot.failed:
