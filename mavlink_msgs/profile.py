@@ -26,6 +26,7 @@ from importlib import resources
 from pathlib import Path
 
 BUILTIN_DIR = "profiles"
+POLE_MAX = 100.0      # 1/s: an ECBF pole beyond the autopilot's rate-loop bandwidth cannot be followed
 
 
 class ProfileError(ValueError):
@@ -185,20 +186,21 @@ def _parse(data: dict, where: str) -> Profile:
                              "attitude_loop", "noise", "control", "poles"})
     fr = data["frame"]
     check_keys(f"{where} [frame]", fr, {"mass", "gravity", "arm_length", "inertia", "kf", "kw"})
-    frame = Frame(_num("frame.mass", fr["mass"], positive=True), _num("frame.gravity", fr["gravity"], positive=True),
-                  _num("frame.arm_length", fr["arm_length"], positive=True),
-                  _vec("frame.inertia", fr["inertia"], 3, positive=True),
-                  _num("frame.kf", fr["kf"], positive=True), _num("frame.kw", fr["kw"], positive=True))
+    frame = Frame(_num(f"{where} [frame].mass", fr["mass"], positive=True),
+                  _num(f"{where} [frame].gravity", fr["gravity"], positive=True),
+                  _num(f"{where} [frame].arm_length", fr["arm_length"], positive=True),
+                  _vec(f"{where} [frame].inertia", fr["inertia"], 3, positive=True),
+                  _num(f"{where} [frame].kf", fr["kf"], positive=True), _num(f"{where} [frame].kw", fr["kw"], positive=True))
     ac = data["actuator"]
     model = ac.get("model") if isinstance(ac, dict) else None
     if model == "ideal":
         check_keys(f"{where} [actuator]", ac, {"model", "thrust_max", "torque_max"})
-        actuator = Actuator("ideal", _num("actuator.thrust_max", ac["thrust_max"], positive=True),
-                            _vec("actuator.torque_max", ac["torque_max"], 3, positive=True))
+        actuator = Actuator("ideal", _num(f"{where} [actuator].thrust_max", ac["thrust_max"], positive=True),
+                            _vec(f"{where} [actuator].torque_max", ac["torque_max"], 3, positive=True))
     elif model == "rotors":
         check_keys(f"{where} [actuator]", ac, {"model", "rotor_thrust_max", "yaw_moment_ratio"})
-        fmax = _num("actuator.rotor_thrust_max", ac["rotor_thrust_max"], positive=True)
-        k = _num("actuator.yaw_moment_ratio", ac["yaw_moment_ratio"], positive=True)
+        fmax = _num(f"{where} [actuator].rotor_thrust_max", ac["rotor_thrust_max"], positive=True)
+        k = _num(f"{where} [actuator].yaw_moment_ratio", ac["yaw_moment_ratio"], positive=True)
         a = frame.arm_length / math.sqrt(2.0)
         # Largest torque with the others zero: half the rotors at fmax on one side.
         actuator = Actuator("rotors", 4 * fmax, (2 * a * fmax, 2 * a * fmax, 2 * k * fmax), fmax, k)
@@ -208,32 +210,37 @@ def _parse(data: dict, where: str) -> Profile:
     check_keys(f"{where} [thrust_curve]", tc, {"kind"}, {"expo"})
     if tc["kind"] not in ("linear", "expo"):
         raise ProfileError(f"{where} [thrust_curve].kind: expected 'linear' or 'expo', got {tc['kind']!r}")
-    expo = _num("thrust_curve.expo", tc.get("expo", 0.0), nonneg=True)
+    expo = _num(f"{where} [thrust_curve].expo", tc.get("expo", 0.0), nonneg=True)
     if expo >= 1.0:
-        raise ProfileError(f"{where} [thrust_curve].expo must be in [0, 1), got {expo}")
+        raise ProfileError(f"{where} [thrust_curve].expo: must be in [0, 1), got {expo}")
     rl = data["rate_loop"]
     check_keys(f"{where} [rate_loop]", rl, {"gain"})
     al = data["attitude_loop"]
     check_keys(f"{where} [attitude_loop]", al, {"gain"})
     nz = data["noise"]
     check_keys(f"{where} [noise]", nz, {"position", "velocity", "attitude", "rates"})
-    noise = Noise(*(_num(f"noise.{k}", nz[k], nonneg=True) for k in ("position", "velocity", "attitude", "rates")))
+    noise = Noise(*(_num(f"{where} [noise].{k}", nz[k], nonneg=True)
+                    for k in ("position", "velocity", "attitude", "rates")))
     ct = data["control"]
     check_keys(f"{where} [control]", ct, {"kp", "kd", "attitude_p", "yaw_p", "tilt_max"})
-    tilt_max = _num("control.tilt_max", ct["tilt_max"], positive=True)
+    tilt_max = _num(f"{where} [control].tilt_max", ct["tilt_max"], positive=True)
     if tilt_max >= 1.0:
-        raise ProfileError(f"{where} [control].tilt_max must be in (0, 1), got {tilt_max}")
-    control = Control(_vec("control.kp", ct["kp"], 3, positive=True), _vec("control.kd", ct["kd"], 3, positive=True),
-                      _num("control.attitude_p", ct["attitude_p"], positive=True),
-                      _num("control.yaw_p", ct["yaw_p"], positive=True), tilt_max)
+        raise ProfileError(f"{where} [control].tilt_max: must be in (0, 1), got {tilt_max}")
+    control = Control(_vec(f"{where} [control].kp", ct["kp"], 3, positive=True),
+                      _vec(f"{where} [control].kd", ct["kd"], 3, positive=True),
+                      _num(f"{where} [control].attitude_p", ct["attitude_p"], positive=True),
+                      _num(f"{where} [control].yaw_p", ct["yaw_p"], positive=True), tilt_max)
     pl = data["poles"]
     check_keys(f"{where} [poles]", pl, set(RELATIVE_DEGREE))
-    poles = Poles(**{k: _vec(f"poles.{k}", pl[k], RELATIVE_DEGREE[k], positive=True) for k in RELATIVE_DEGREE})
+    poles = Poles(**{k: _vec(f"{where} [poles].{k}", pl[k], RELATIVE_DEGREE[k], positive=True) for k in RELATIVE_DEGREE})
+    for k in RELATIVE_DEGREE:     # the bound scenario barriers' own poles meet (else refused later, naming no file)
+        if any(v > POLE_MAX for v in getattr(poles, k)):
+            raise ProfileError(f"{where} [poles].{k}: must be in (0, {POLE_MAX:g}] 1/s, got {pl[k]!r}")
     if not isinstance(data["name"], str) or not isinstance(data["source"], str):
         raise ProfileError(f"{where}: name and source must be strings")
     return Profile(data["name"], data["source"], frame, actuator, ThrustCurve(tc["kind"], expo),
-                   _vec("rate_loop.gain", rl["gain"], 3, positive=True),
-                   _num("attitude_loop.gain", al["gain"], positive=True), noise, control, poles)
+                   _vec(f"{where} [rate_loop].gain", rl["gain"], 3, positive=True),
+                   _num(f"{where} [attitude_loop].gain", al["gain"], positive=True), noise, control, poles)
 
 
 def builtins(folder: str) -> list[str]:

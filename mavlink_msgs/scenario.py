@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from .profile import RELATIVE_DEGREE, ProfileError, _num, _vec, builtins, check_keys, read_toml
+from .profile import POLE_MAX, RELATIVE_DEGREE, ProfileError, _num, _vec, builtins, check_keys, read_toml
 
 BUILTIN_DIR = "scenarios"
 # How many states each barrier kind constrains (its centre/limit length); tilt takes one angle.
@@ -58,7 +58,6 @@ BARRIER_STATES = {"altitude_position": 1, "altitude_velocity": 1, "altitude_comb
 # 0.56·p and the ECBF's gains then grow like r^δ within the last few per cent of the limit (r = 1000 was
 # accepted and flew +654 mm outside).
 R_MAX = 12
-POLE_MAX = 100.0      # 1/s: an ECBF pole beyond the autopilot's rate-loop bandwidth cannot be followed
 # The flight envelope a barrier may describe (SI; NED, so "above ground" is z < 0): per kind, the range of its
 # limits (half-widths) and the largest |centre|.  Outside it no multicopter we fly goes, and a value there is a
 # typo (centimetres for metres) or a set the vehicle cannot be kept in.  Velocity sets must contain hover
@@ -188,47 +187,67 @@ def _barrier(i: int, b: dict, where: str) -> BarrierConfig:
     return BarrierConfig(kind, center, limit, r, poles, enabled)
 
 
+def parse_barriers(tables, where: str) -> tuple[BarrierConfig, ...]:
+    """The ``[[barrier]]`` tables of a scenario or companion config file; each kind at most once."""
+    if not isinstance(tables, list):
+        raise ProfileError(f"{where} [[barrier]]: expected an array of tables, got {tables!r}")
+    out: list[BarrierConfig] = []
+    for i, b in enumerate(tables):
+        cfg = _barrier(i, b, where)
+        first = next((j for j, c in enumerate(out) if c.kind == cfg.kind), None)
+        if first is not None:
+            raise ProfileError(f"{where} [[barrier]] #{i + 1} ({cfg.kind}): barrier {cfg.kind!r} configured twice "
+                               f"(first in #{first + 1})")
+        out.append(cfg)
+    return tuple(out)
+
+
 def parse_scenario(data: dict, where: str) -> Scenario:
     check_keys(where, data, {"name", "description", "profile", "duration", "initial", "reference"},
                {"seed", "noise", "barrier", "event", "wind"})
     ini = data["initial"]
     check_keys(f"{where} [initial]", ini, set(), {"position", "velocity", "attitude", "rates"})
-    initial = Initial(**{k: _vec(f"{where} initial.{k}", v, 3) for k, v in ini.items()})
+    initial = Initial(**{k: _vec(f"{where} [initial].{k}", v, 3) for k, v in ini.items()})
     if initial.position[2] > 0.0:
-        raise ProfileError(f"{where} initial.position: z = {initial.position[2]:g} m is below the ground "
+        raise ProfileError(f"{where} [initial].position: z = {initial.position[2]:g} m is below the ground "
                            f"(NED: the ground is z = 0, up is z < 0)")
     ref = data["reference"]
     check_keys(f"{where} [reference]", ref, {"amplitude", "omega", "offset"}, {"yaw"})
     yaw = ref.get("yaw", "atan2")
     if yaw != "atan2":
-        yaw = _num("reference.yaw", yaw)
-    reference = Reference(_vec("reference.amplitude", ref["amplitude"], 3),
-                          _vec("reference.omega", ref["omega"], 3), _vec("reference.offset", ref["offset"], 3), yaw)
-    barriers = tuple(_barrier(i, b, where) for i, b in enumerate(data.get("barrier", [])))
+        yaw = _num(f"{where} [reference].yaw", yaw)
+    reference = Reference(_vec(f"{where} [reference].amplitude", ref["amplitude"], 3),
+                          _vec(f"{where} [reference].omega", ref["omega"], 3),
+                          _vec(f"{where} [reference].offset", ref["offset"], 3), yaw)
+    barriers = parse_barriers(data.get("barrier", []), where)
     events = []
+    if not isinstance(data.get("event", []), list):
+        raise ProfileError(f"{where} [[event]]: expected an array of tables, got {data['event']!r}")
     for i, ev in enumerate(data.get("event", [])):
-        check_keys(f"{where} [[event]] #{i + 1}", ev, {"t", "set"})
+        w = f"{where} [[event]] #{i + 1}"
+        check_keys(w, ev, {"t", "set"})
         if not isinstance(ev["set"], dict) or not ev["set"]:
-            raise ProfileError(f"{where} [[event]] #{i + 1}.set: expected a table of PARAM = value")
-        vals = {str(k): _num(f"event.set.{k}", v) for k, v in ev["set"].items()}
+            raise ProfileError(f"{w}.set: expected a table of PARAM = value")
+        vals = {str(k): _num(f"{w}.set.{k}", v) for k, v in ev["set"].items()}
         if any(len(k) > 16 for k in vals):
-            raise ProfileError(f"{where} [[event]] #{i + 1}: MAVLink parameter ids are at most 16 characters")
-        events.append(Event(_num(f"event #{i + 1}.t", ev["t"], nonneg=True), vals))
+            raise ProfileError(f"{w}.set: MAVLink parameter ids are at most 16 characters")
+        events.append(Event(_num(f"{w}.t", ev["t"], nonneg=True), vals))
     wind = Wind()
     if "wind" in data:
         wd = data["wind"]
         check_keys(f"{where} [wind]", wd, set(), {"force", "gust", "gust_tau"})
-        wind = Wind(_vec("wind.force", wd.get("force", [0, 0, 0]), 3), _num("wind.gust", wd.get("gust", 0.0), nonneg=True),
-                    _num("wind.gust_tau", wd.get("gust_tau", 2.0), positive=True))
+        wind = Wind(_vec(f"{where} [wind].force", wd.get("force", [0, 0, 0]), 3),
+                    _num(f"{where} [wind].gust", wd.get("gust", 0.0), nonneg=True),
+                    _num(f"{where} [wind].gust_tau", wd.get("gust_tau", 2.0), positive=True))
     seed = data.get("seed", 1)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ProfileError(f"{where}: seed must be a non-negative integer, got {seed!r}")
+        raise ProfileError(f"{where} seed: must be a non-negative integer, got {seed!r}")
     for k in ("name", "description", "profile"):
         if not isinstance(data[k], str):
-            raise ProfileError(f"{where}: {k} must be a string")
+            raise ProfileError(f"{where} {k}: must be a string, got {data[k]!r}")
     return Scenario(data["name"], data["description"], data["profile"],
-                    _num("duration", data["duration"], positive=True), seed,
-                    _num("noise", data.get("noise", 1.0), nonneg=True), initial, reference, barriers,
+                    _num(f"{where} duration", data["duration"], positive=True), seed,
+                    _num(f"{where} noise", data.get("noise", 1.0), nonneg=True), initial, reference, barriers,
                     tuple(sorted(events, key=lambda e: e.t)), wind, where)
 
 

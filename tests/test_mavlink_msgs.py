@@ -476,21 +476,21 @@ def test_profile_loads_from_a_path_and_records_it(tmp_path):
 @pytest.mark.parametrize("old,new,must_name", [
     ("kf = 0.88", "kf = 0.88\nbogus = 1", "bogus"),                               # unknown key
     ("kf = 0.88\n", "", "kf"),                                                   # missing key
-    ("mass = 0.45", 'mass = "heavy"', "frame.mass"),                             # wrong type
-    ("mass = 0.45", "mass = true", "frame.mass"),                                # bool is not a number
-    ("mass = 0.45", "mass = -0.45", "frame.mass"),                               # negative mass
-    ("mass = 0.45", "mass = 0", "frame.mass"),
-    ("inertia = [0.091, 0.091, 0.182]", "inertia = [0.091, 0.091]", "frame.inertia"),
-    ("inertia = [0.091, 0.091, 0.182]", "inertia = [0.091, -0.091, 0.182]", "frame.inertia"),
-    ("tilt = [10.0, 10.0]", "tilt = [10.0]", "poles.tilt"),                      # wrong-length poles
-    ("lateral_position = [4.0, 4.0, 4.0, 4.0]", "lateral_position = [4.0, 4.0, 4.0]", "poles.lateral_position"),
-    ("altitude_velocity = [4.0]", "altitude_velocity = [-4.0]", "poles.altitude_velocity"),
+    ("mass = 0.45", 'mass = "heavy"', "[frame].mass"),                           # wrong type
+    ("mass = 0.45", "mass = true", "[frame].mass"),                              # bool is not a number
+    ("mass = 0.45", "mass = -0.45", "[frame].mass"),                             # negative mass
+    ("mass = 0.45", "mass = 0", "[frame].mass"),
+    ("inertia = [0.091, 0.091, 0.182]", "inertia = [0.091, 0.091]", "[frame].inertia"),
+    ("inertia = [0.091, 0.091, 0.182]", "inertia = [0.091, -0.091, 0.182]", "[frame].inertia"),
+    ("tilt = [10.0, 10.0]", "tilt = [10.0]", "[poles].tilt"),                    # wrong-length poles
+    ("lateral_position = [4.0, 4.0, 4.0, 4.0]", "lateral_position = [4.0, 4.0, 4.0]", "[poles].lateral_position"),
+    ("altitude_velocity = [4.0]", "altitude_velocity = [-4.0]", "[poles].altitude_velocity"),
     ('model = "ideal"', 'model = "magic"', "model"),
     ('kind = "linear"', 'kind = "cubic"', "kind"),
     ('kind = "linear"', 'kind = "expo"\nexpo = 1.0', "expo"),
     ("tilt_max = 0.4", "tilt_max = 1.2", "tilt_max"),
-    ("position = 0.02", "position = -0.02", "noise.position"),
-    ("gain = 8.0", "gain = [8.0]", "attitude_loop.gain"),
+    ("position = 0.02", "position = -0.02", "[noise].position"),
+    ("gain = 8.0", "gain = [8.0]", "[attitude_loop].gain"),
     ("[rate_loop]", "[rate_loops]", "rate_loop"),                                # misspelt section
     ('name = "paper"', "name = 3", "name"),
 ])
@@ -674,7 +674,7 @@ def test_scenario_file_loads_with_defaults_and_sorted_events(tmp_path):
     ("position = [0, 0, -3]", "position = [0, 0, -3]\nspeed = 1", "speed"),
     ("set = { QS_LV_LIM1 = 1.25 }", "set = { QS_A_VERY_LONG_PARAM_ID = 1.25 }", "16"),
     ("set = { QS_LV_LIM1 = 1.25 }", "set = {}", "set"),
-    ("offset = [0, 0, -3]", 'offset = [0, 0, -3]\nyaw = "north"', "reference.yaw"),
+    ("offset = [0, 0, -3]", 'offset = [0, 0, -3]\nyaw = "north"', "[reference].yaw"),
 ])
 def test_bad_scenario_is_a_profile_error_naming_the_key(tmp_path, old, new, must_name):
     path = write_profile(tmp_path, edit(old, new, SCENARIO), "s.toml")
