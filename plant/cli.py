@@ -8,21 +8,27 @@ Bad profiles, scenarios or options are a clear message on stderr and exit status
 """
 from __future__ import annotations
 
-import argparse
-import math
 import sys
 
-from mavlink_msgs.attitude import euler_to_quat
-from mavlink_msgs.link import Link
-from mavlink_msgs.profile import ProfileError, load_profile
-from mavlink_msgs.scenario import load_scenario
+try:    # Ctrl-C while Python imports us (before main() runs): one line, exit 130, as main() does
+    import argparse
+    import math
+    import signal
 
-from .autopilot import DIALECTS, offboard_loss_action
-from .dynamics import State
-from .node import COMPONENT_ID, SYSTEM_ID, Node
-from .truth import TruthLog
-from .vehicle import Vehicle
-from .wind import Wind
+    from mavlink_msgs.attitude import euler_to_quat
+    from mavlink_msgs.link import Link
+    from mavlink_msgs.profile import ProfileError, load_profile
+    from mavlink_msgs.scenario import load_scenario
+
+    from .autopilot import DIALECTS, offboard_loss_action
+    from .dynamics import State
+    from .node import COMPONENT_ID, SYSTEM_ID, Node
+    from .truth import TruthLog
+    from .vehicle import Vehicle
+    from .wind import Wind
+except KeyboardInterrupt:
+    print("quad-plant: interrupted", file=sys.stderr)
+    raise SystemExit(130) from None
 
 DEFAULT_CONNECT = "udpin:127.0.0.1:14560"
 
@@ -129,7 +135,14 @@ def build(args):
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    try:
+        return _main(sys.argv[1:] if argv is None else argv)
+    except KeyboardInterrupt:        # Ctrl-C before the node's own handler (start-up): no traceback
+        print("\nquad-plant: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str]) -> int:
     if argv[:1] == ["bench"]:
         from .bench import main as bench_main
         return bench_main(argv[1:])
@@ -171,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for link in links:
             link.close()
-    return 0
+    return 130 if node.stopped_by == signal.SIGINT else 0     # Ctrl-C: as a shell expects
 
 
 if __name__ == "__main__":

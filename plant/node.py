@@ -130,6 +130,7 @@ class Node:
         for mid, _ in STREAMS:
             self._set_interval(mid, None)
         self._stop = False
+        self.stopped_by: int | None = None        # the signal that stopped run() (SIGINT: exit 130)
         self._last_report = 0.0
         self._reported = self._bad_input_key()    # report only once something happened
         self._reject_text_at: dict[str, float] = {}
@@ -484,8 +485,9 @@ class Node:
         if msg:
             self._announce(msg)
 
-    def stop(self, *_) -> None:
+    def stop(self, signum: int | None = None, _frame=None) -> None:
         self._stop = True
+        self.stopped_by = signum
 
     def run(self) -> None:
         for sig in (signal.SIGTERM, signal.SIGINT):
