@@ -282,7 +282,7 @@ def test_plant_companion_and_fly_through_a_lossy_link(procs):
     pc = free_udp_port()
     procs.start("companion", [py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{pw}",
                               "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", "none", "--scenario", "hover",
-                              "--quiet"])
+                              "--no-barriers", "--quiet"])
     time.sleep(0.3)                                  # the companion bound before the pilot's first packet
     fly = procs.start("fly", [py, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}",
                               "--scenario", "hover", "--duration", "3", "--quiet"])
