@@ -133,8 +133,9 @@ def heartbeat(mav_type: int, autopilot: int, base_mode: int = 0, custom_mode: in
 
 
 def statustext(severity: int, text: str) -> list:
-    """STATUSTEXT messages for ``text``: 50 characters a chunk, chunks tied by id (MAVLink 2)."""
-    data = text.encode("utf-8", "replace")
+    """STATUSTEXT messages for ``text``: 50 characters a chunk, chunks tied by id (MAVLink 2).  ASCII only: GCSs
+    show other bytes as garbage, and a chunk boundary can split a UTF-8 character (measured in MAVProxy)."""
+    data = text.replace("±", "+-").replace("→", "->").replace("σ", "sigma").encode("ascii", "replace")
     if len(data) <= 50:
         return [mavlink.MAVLink_statustext_message(severity, data, 0, 0)]
     msg_id = (hash(text) & 0xFFFE) + 1

@@ -692,7 +692,7 @@ def test_parameters_with_a_plain_pymavlink_gcs(procs, rigs, scenario):
         rig.comp = procs("companion2", "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{rig.veh.port}",
                          "--commander", f"udpout:127.0.0.1:{rig.cmdr.port}", "--gcs",
                          f"udpout:127.0.0.1:{rig.gcs.port}", "--gcs", f"udpout:127.0.0.1:{gport}",
-                         "--scenario", str(scenario))
+                         "--scenario", str(scenario), "--allow-unsigned-params")
         rig.up()
         got: list = []
         mark = [0]
@@ -788,7 +788,8 @@ def test_limit_changed_in_flight_and_barrier_values(procs, rigs, scenario, tmp_p
     QS_LP_LIM1 = 1.0 then puts it outside the new set: it is brought back, and once inside
     (x <= 1 m on the truth) it stays inside, within 5 mm."""
     plant, port = start_plant(procs, scenario, tmp_path)
-    rig = rigs(procs, "--scenario", str(scenario), vehicle_port=port, nominal=cascade_toward((5.0, 0.0, -3.0)))
+    rig = rigs(procs, "--scenario", str(scenario), "--allow-unsigned-params", vehicle_port=port,
+               nominal=cascade_toward((5.0, 0.0, -3.0)))
     rig.up()
     held = lambda: rig.last_lpn is not None and rig.last_lpn.x > 1.8 and abs(rig.last_lpn.vx) < 0.05  # noqa: E731
     assert rig.pump(15.0, until=held), f"not held at the 2 m limit: {rig.last_lpn}"
@@ -921,22 +922,19 @@ def test_a_flood_on_a_ground_socket_does_not_starve_the_vehicle_loop(procs, rigs
     rig.up()
     assert rig.pump(3.0, until=lambda: len(rig.vehicle_sats()) > 100)
     flood = rig.gcs.frame(apm.MAVLink_param_request_list_message(1, COMPANION))
-    flooder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)   # any local socket may send to a udpout link
+    flooder = rig.gcs.sock      # the GCS's own socket: a udpout link hears only its peer (a stranger's is dropped)
     t0 = time.monotonic()
-    try:
-        sent = 0
-        while sent < 50_000 and time.monotonic() - t0 < 8.0:
-            for _ in range(500):
-                try:
-                    flooder.sendto(flood, rig.gcs.addr)
-                    sent += 1
-                except BlockingIOError:
-                    break
-            rig.pump(0.005)
-        t1 = time.monotonic()
-        rig.pump(1.0)
-    finally:
-        flooder.close()
+    sent = 0
+    while sent < 50_000 and time.monotonic() - t0 < 8.0:
+        for _ in range(500):
+            try:
+                flooder.sendto(flood, rig.gcs.addr)
+                sent += 1
+            except BlockingIOError:
+                break
+        rig.pump(0.005)
+    t1 = time.monotonic()
+    rig.pump(1.0)
     cmds = sorted(t for t, _, m in rig.vehicle_sats(t0) if m.get_srcComponent() == COMPANION)
     gaps = [b - a for a, b in zip(cmds, cmds[1:])] + [t1 - cmds[-1]] if cmds else [t1 - t0]
     print(f"\nflood: {sent} PARAM_REQUEST_LISTs in {t1 - t0:.2f} s; safe commands meanwhile {len(cmds)}, "

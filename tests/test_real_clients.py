@@ -101,8 +101,9 @@ def start_plant(procs: ProcGroup, scenario: Path, truth: Path, connect: str = "u
     return plant.local_port(timeout=15)
 
 
-def start_companion(procs: ProcGroup, scenario: Path, vehicle_port: int, commander_port: int, gcs_port: int) -> None:
-    procs.start("companion", [sys.executable, "-m", "companion", "run",
+def start_companion(procs: ProcGroup, scenario: Path, vehicle_port: int, commander_port: int, gcs_port: int,
+                    *extra: str) -> None:
+    procs.start("companion", [sys.executable, "-m", "companion", "run", *extra,
                               "--vehicle", f"udpout:127.0.0.1:{vehicle_port}",
                               "--commander", f"udpout:127.0.0.1:{commander_port}",
                               "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--scenario", str(scenario),
@@ -263,7 +264,7 @@ def test_mavproxy_reads_and_sets_companion_parameters(tmp_path):
     commander, gcs = free_udp_port(), free_udp_port()
     with Procs(tmp_path) as procs:
         vport = start_plant(procs, scn, truth)
-        start_companion(procs, scn, vport, commander, gcs)
+        start_companion(procs, scn, vport, commander, gcs, "--allow-unsigned-params")
         procs.start("fly", [sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{commander}",
                             "--scenario", str(scn), "--rate-hz", "50", "--duration", "60"])
         # Not --daemon / --non-interactive: MAVProxy 1.8 then never reads stdin.  Piped stdin, no TTY, works.

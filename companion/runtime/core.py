@@ -262,14 +262,16 @@ class CompanionCore:
         return self.barriers.set_param(name, value)
 
     # -- helpers ------------------------------------------------------------------------------
-    def _say(self, severity: int, text: str, key: str | None = None, now: float = 0.0) -> list[Out]:
-        """STATUSTEXT to the ground (rate-limited per key)."""
+    def _say(self, severity: int, text: str, key: str | None = None, now: float = 0.0,
+             component: int | None = None) -> list[Out]:
+        """STATUSTEXT to the ground (rate-limited per key); ``component``: said as that one (a refusal of what was
+        sent to the autopilot is said as the autopilot's: MAVProxy prints only its target component's texts)."""
         if key is not None:
             if now - self._said.get(key, -math.inf) < STATUSTEXT_MIN_GAP:
                 return []
             self._said[key] = now
         self.notes.append(text)
-        return [Out(GROUND, msg=m) for m in statustext(severity, "QS: " + text)]
+        return [Out(GROUND, msg=m, component=component) for m in statustext(severity, "QS: " + text)]
 
     def _ours(self, msg) -> bool:
         tc = getattr(msg, "target_component", None)
@@ -637,8 +639,8 @@ class CompanionCore:
                                                 msg.get_srcSystem(), msg.get_srcComponent()))]
         if role == COMMANDER and not self._for_vehicle(msg):
             self.counters.wrong_target += 1     # one vehicle: the commander talks to it and nobody else
-            return self._refuse(msg, Verdict(REFUSE, f"addressed to system {msg.target_system}, not the vehicle "
-                                             f"({self.system_id})", "wrong target"), role, now)
+            return self._refuse(msg, Verdict(REFUSE, f"the vehicle is system {self.system_id}",
+                                             f"{mtype} for system {msg.target_system}"), role, now)
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             v = command_verdict(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
                                               msg.param6, msg.param7), role, self.vehicle_view(now), mavlink,
@@ -665,12 +667,12 @@ class CompanionCore:
         if mtype in BYPASS_SETPOINTS:
             self.counters.refused_bypass += 1
         who = f"{role} {msg.get_srcSystem()}/{msg.get_srcComponent()}"
-        out = self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {key} from the {who}: {v.reason}",
-                        key=f"refused {key}", now=now)
         # The answer comes from the component addressed (the vehicle's, 1, when it was 0 or 1): the sender's
         # command or upload protocol then ends at once with DENIED instead of retrying into a timeout.
         tc = getattr(msg, "target_component", 0)
         comp = COMP_AUTOPILOT if tc in (0, COMP_AUTOPILOT) else COMP_ONBOARD_COMPUTER
+        out = self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {key} from the {who}: {v.reason}",
+                        key=f"refused {key}", now=now, component=comp)
         ss, sc = msg.get_srcSystem(), msg.get_srcComponent()
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             out.append(Out(GROUND, msg=command_ack(msg.command, mavlink.MAV_RESULT_DENIED, ss, sc), component=comp))
@@ -794,7 +796,7 @@ class CompanionCore:
             self.counters.refused[key] = self.counters.refused.get(key, 0) + 1
             who = f"{role} {msg.get_srcSystem()}/{msg.get_srcComponent()}"
             return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {key} from the {who}: {why}",
-                             key="refused param", now=now) + [self._param_out(name, comp)]
+                             key="refused param", now=now, component=comp) + [self._param_out(name, comp)]
         before = self.barriers.adjustments()
         why = self.set_param(name, float(msg.param_value))
         out = []

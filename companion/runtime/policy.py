@@ -20,6 +20,7 @@ written only by the operator (core.py: signed with a key, or unsigned when allow
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 COMMANDER, GCS = "commander", "gcs"
@@ -103,6 +104,11 @@ class VehicleView:
     stream_ids: tuple[int, ...] = (30, 31, 32)   # ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED
 
 
+def _int(x: float) -> int | None:
+    """A command parameter as an integer; None when it is not one (MAVSDK sends NaN for unused ones)."""
+    return int(x) if isinstance(x, (int, float)) and math.isfinite(x) and abs(x) < 2 ** 31 else None
+
+
 def command_name(command: int, mavlink) -> str:
     e = mavlink.enums["MAV_CMD"].get(command)
     return e.name if e is not None else f"MAV_CMD {command}"
@@ -155,24 +161,28 @@ def command_verdict(command: int, params: tuple[float, ...], role: str, vehicle:
         return Verdict(FORWARD, key=name)
     if name not in _CHECKED_COMMANDS:
         return Verdict(REFUSE, _REFUSED_COMMANDS.get(name, "not on the commander's allow-list"), name)
-    p1, p2, p3 = params[0], params[1], params[2]
+    p1, p2, p3 = (_int(p) for p in params[:3])
     if name == "MAV_CMD_COMPONENT_ARM_DISARM":
-        if p1 == 1.0:
-            if int(p2) == ARM_FORCE:
+        if p1 == 1:
+            if p2 == ARM_FORCE:
                 return Verdict(REFUSE, "a forced arm skips the vehicle's pre-arm checks", name)
             return Verdict(FORWARD, key=name)
-        if int(p2) == DISARM_FORCE:
+        if p1 != 0:
+            return Verdict(REFUSE, f"param1 {params[0]!r} is neither arm (1) nor disarm (0)", name)
+        if p2 == DISARM_FORCE:
             return Verdict(REFUSE, "a forced disarm stops the motors wherever the vehicle is", name)
         if vehicle.armed and vehicle.airborne is not False:
             where = "in flight" if vehicle.airborne else "while it is not known to be on the ground"
             return Verdict(REFUSE, f"disarm {where}: the vehicle would fall", name)
         return Verdict(FORWARD, key=name)
     if name == "MAV_CMD_DO_SET_MODE":
-        v = mode_verdict(vehicle.dialect, int(p1), int(p2), int(p3) if vehicle.dialect == "px4" else None)
+        if p1 is None or p2 is None:
+            return Verdict(REFUSE, f"mode {params[:2]!r} is not a number", name)
+        v = mode_verdict(vehicle.dialect, p1, p2, (p3 or 0) if vehicle.dialect == "px4" else None)
         return Verdict(v.action, v.reason, name if v.action == FORWARD else f"{name} ({v.key})")
     if name == "MAV_CMD_SET_MESSAGE_INTERVAL":
-        if int(p1) in vehicle.stream_ids:
-            return Verdict(REFUSE, f"message {int(p1)} is a stream the safety loop runs on", name)
+        if p1 is None or p1 in vehicle.stream_ids:
+            return Verdict(REFUSE, f"message {params[0]!r} is a stream the safety loop runs on (or no id)", name)
         return Verdict(FORWARD, key=name)
     return Verdict(FORWARD, key=name)        # take-off, land, return
 

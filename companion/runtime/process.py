@@ -98,6 +98,7 @@ class CompanionProcess:
         self._bad_said = dict.fromkeys(BAD_INPUT_KINDS, 0)
         self._next_bad_say = 0.0
         self.encode_errors = 0
+        self.handler_errors = 0
         self.running = True
 
     def dispatch(self, outs) -> None:
@@ -130,7 +131,7 @@ class CompanionProcess:
         for r in self.vehicle.recv():
             if tlog:
                 tlog.write(r.raw)
-            self.dispatch(self.core.from_vehicle(r.msg, r.raw, now))
+            self.dispatch(self._guarded(self.core.from_vehicle, r, now))
             if self.vehicle.locked is None and self.core.bound and r.msg.get_type() == "HEARTBEAT" \
                     and r.msg.get_srcSystem() == self.core.system_id and r.addr is not None:
                 self.vehicle.lock(r.addr)       # a udpin vehicle link: from now on only the vehicle's address
@@ -138,7 +139,7 @@ class CompanionProcess:
             for r in g.recv(GROUND_BATCH):
                 if tlog:
                     tlog.write(r.raw)
-                self.dispatch(self.core.from_ground(r.msg, r.raw, now, role, r.signed))
+                self.dispatch(self._guarded(self.core.from_ground, r, now, role, r.signed))
         self.dispatch(self.core.decide(time.monotonic()))
         self.dispatch(self.core.tick(time.monotonic()))
         self._say_bad_input(now)
@@ -153,6 +154,18 @@ class CompanionProcess:
         if now >= self._next_report:
             self._next_report = now + REPORT_PERIOD
             self.report()
+
+    def _guarded(self, handler, r, now: float, *args) -> list:
+        """One message through the core.  A message the core fails on (a bug, or input nobody foresaw) is
+        dropped, not forwarded, and said; the loop goes on (measured: NaN command parameters once ended it)."""
+        try:
+            return handler(r.msg, r.raw, now, *args)
+        except Exception as e:       # noqa: BLE001 -- the safety loop must outlive any one message
+            self.handler_errors += 1
+            text = f"dropped {r.msg.get_type()} from {r.msg.get_srcSystem()}/{r.msg.get_srcComponent()}: " \
+                   f"{type(e).__name__}: {e}"
+            self.log(f"[companion] {text}", file=sys.stderr)
+            return self.core._say(mavlink.MAV_SEVERITY_ERROR, text, key="handler error", now=now)
 
     def _say_bad_input(self, now: float) -> None:
         """Malformed input (garbage, CRC errors, truncated frames) never reaches the core: say so on
