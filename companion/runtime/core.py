@@ -57,6 +57,12 @@ MISSION_UPLOADS = ("MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION
 # Who may write the barrier parameters (QS_*): nobody ("none", the default without a key), the GCS links
 # unsigned ("unsigned": --allow-unsigned-params), or only messages signed with the key ("signed").
 PARAM_WRITES = ("none", "unsigned", "signed")
+# Parameter bounds beyond the barriers' own (mavlink_msgs/scenario.barrier_bounds_error): telemetry blind for
+# longer than TLM_TMO_MAX leaves an estimate too old to certify anything on; a commander silent for longer than
+# CMD_TMO_MAX is no longer steering.
+EST_K_RANGE = (1.0, 5.0)
+CMD_TMO_MAX = 30.0
+TLM_TMO_MAX = 2.0
 LANDED_FRESH = 3.0           # s: an EXTENDED_SYS_STATE landed state older than this is not used
 AIRBORNE_HEIGHT = 0.3        # m above the local origin, or
 AIRBORNE_SPEED = 0.3         # m/s: without a landed state the vehicle counts as airborne beyond either
@@ -153,6 +159,7 @@ class CoreConfig:
     tlm_timeout: float = 0.5         # s of wall time without telemetry → blind level hold
     lockstep_wait: float = 0.0       # s of wall time to wait for a tick's nominal (0: not lockstep)
     allow: tuple[str, ...] = ()      # refused messages / MAV_CMD names let through (policy.py)
+    deny: tuple[str, ...] = ()       # messages / MAV_CMD names the commander may not send after all
     est_k: float = EST_K_DEFAULT     # barriers enforced k·σ of the estimate inside their limits (QS_EST_K)
     set_guid_options: bool = False   # ArduPilot: set GUID_OPTIONS bit 3 ourselves instead of only checking it
     vehicle_system: int | None = None  # the vehicle's system id (None: the first autopilot HEARTBEAT's)
@@ -246,13 +253,16 @@ class CompanionCore:
 
     def set_param(self, name: str, value: float) -> str | None:
         if name == "QS_EST_K":
-            if not (math.isfinite(value) and 0.0 <= value <= 5.0):
-                return f"{name}: must be within 0 .. 5 (sigmas), got {value}"
+            # Below 1 σ the barriers are kept on an estimate that is off by more than the margin one step in
+            # three: the guarantee is on the truth (issue 4 measured 2σ needed to halve the overshoot).
+            if not (math.isfinite(value) and EST_K_RANGE[0] <= value <= EST_K_RANGE[1]):
+                return f"{name}: must be within {EST_K_RANGE[0]:g} .. {EST_K_RANGE[1]:g} (sigmas), got {value}"
             self.cfg.est_k = value
             return None
         if name in ("QS_CMD_TMO", "QS_TLM_TMO"):
-            if not (math.isfinite(value) and 0.05 <= value <= 30.0):
-                return f"{name}: must be within 0.05 .. 30 s, got {value}"
+            hi = CMD_TMO_MAX if name == "QS_CMD_TMO" else TLM_TMO_MAX
+            if not (math.isfinite(value) and 0.05 <= value <= hi):
+                return f"{name}: must be within 0.05 .. {hi:g} s, got {value}"
             if name == "QS_CMD_TMO":
                 self.cfg.cmd_timeout = value
                 self.filter.nominal_timeout = value
@@ -644,11 +654,11 @@ class CompanionCore:
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             v = command_verdict(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
                                               msg.param6, msg.param7), role, self.vehicle_view(now), mavlink,
-                                self.cfg.allow)
-        elif mtype == "SET_MODE" and role == COMMANDER and "SET_MODE" not in self.cfg.allow:
+                                self.cfg.allow, self.cfg.deny)
+        elif mtype == "SET_MODE" and role == COMMANDER and "SET_MODE" not in self.cfg.allow + self.cfg.deny:
             v = mode_verdict(self.dialect, msg.base_mode, msg.custom_mode)
         else:
-            v = message_verdict(mtype, role, self.cfg.allow)
+            v = message_verdict(mtype, role, self.cfg.allow, self.cfg.deny)
         if v.action == REFUSE:
             return self._refuse(msg, v, role, now)
         if mtype == "SET_ATTITUDE_TARGET":

@@ -114,8 +114,11 @@ def command_name(command: int, mavlink) -> str:
     return e.name if e is not None else f"MAV_CMD {command}"
 
 
-def message_verdict(mtype: str, role: str, allow: tuple[str, ...] = ()) -> Verdict:
-    """A message's verdict by its type alone (commands and modes: ``command_verdict``, ``mode_verdict``)."""
+def message_verdict(mtype: str, role: str, allow: tuple[str, ...] = (), deny: tuple[str, ...] = ()) -> Verdict:
+    """A message's verdict by its type alone (commands and modes: ``command_verdict``, ``mode_verdict``).
+    ``allow``/``deny``: the configuration's additions to the commander's allow-list and removals from it."""
+    if role == COMMANDER and mtype in deny:
+        return Verdict(REFUSE, "denied by the configuration", mtype)
     if mtype == "SET_ATTITUDE_TARGET":
         return Verdict(SAFE, key=mtype)
     if mtype in BYPASS_SETPOINTS:
@@ -150,11 +153,13 @@ def mode_verdict(dialect: str | None, base_mode: int, custom_mode: int, px4_sub:
 
 
 def command_verdict(command: int, params: tuple[float, ...], role: str, vehicle: VehicleView, mavlink,
-                    allow: tuple[str, ...] = ()) -> Verdict:
+                    allow: tuple[str, ...] = (), deny: tuple[str, ...] = ()) -> Verdict:
     """A COMMAND_LONG / COMMAND_INT to the vehicle (params: param1..param7)."""
     name = command_name(command, mavlink)
     if role == GCS:
         return Verdict(FORWARD, key=name)
+    if name in deny:
+        return Verdict(REFUSE, "denied by the configuration", name)
     if name in allow:
         return Verdict(FORWARD, "allowed by the configuration", name)
     if name in _INFO_COMMANDS:
@@ -187,6 +192,18 @@ def command_verdict(command: int, params: tuple[float, ...], role: str, vehicle:
     return Verdict(FORWARD, key=name)        # take-off, land, return
 
 
+def allow_error(names, mavlink) -> str | None:
+    """Why a config's ``allow`` list is not one (None if it is): message names of the dialect, or MAV_CMD_* names."""
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        return f"expected a list of message or MAV_CMD_* names, got {names!r}"
+    messages = {c.msgname for c in mavlink.mavlink_map.values()}
+    commands = {e.name for e in mavlink.enums["MAV_CMD"].values()}
+    bad = [n for n in names if n not in messages and n not in commands]
+    if bad:
+        return f"not a MAVLink message or MAV_CMD_* name: {', '.join(map(repr, bad))}"
+    return None
+
+
 def table() -> str:
     """The policy as the README's table (markdown)."""
     rows = [("SET_ATTITUDE_TARGET", SAFE, SAFE, "filtered through the barrier QPs; the vehicle gets the safe one"),
@@ -198,10 +215,14 @@ def table() -> str:
     rows.append(("COMMAND_* " + ", ".join(n[8:] for n in _INFO_COMMANDS), FORWARD, FORWARD, "they only read"))
     rows.append(("COMMAND_* COMPONENT_ARM_DISARM", "arm; disarm on the ground", FORWARD,
                  "refused: forced arm/disarm, disarm in flight (or not known to be landed)"))
-    rows.append(("COMMAND_* NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH", FORWARD, FORWARD, "the issue's defaults"))
+    rows.append(("COMMAND_* NAV_TAKEOFF", FORWARD, FORWARD, "ArduCopter needs it before GUIDED attitude targets act"))
+    rows.append(("COMMAND_* NAV_LAND, NAV_RETURN_TO_LAUNCH", FORWARD, FORWARD,
+                 "they end a flight under the vehicle's own guidance, outside the barriers: a land descends through "
+                 "an altitude floor, a return climbs to the autopilot's return altitude and flies home; "
+                 "`deny` in the config refuses them"))
     rows.append(("COMMAND_* DO_SET_MODE, SET_MODE", "into " + ", ".join(
         ["PX4 OFFBOARD", *PX4_AUTO_SUB.values()] + [f"ArduCopter {n}" for n in ARDUCOPTER_ALLOWED.values()]),
-        FORWARD, "other modes leave the filter's control"))
+        FORWARD, "other modes leave the filter's control; land and return as NAV_LAND/NAV_RETURN_TO_LAUNCH"))
     rows.append(("COMMAND_* SET_MESSAGE_INTERVAL", "not for ATTITUDE(_QUATERNION), LOCAL_POSITION_NED", FORWARD,
                  "those streams are the safety loop's"))
     for name, why in _REFUSED_COMMANDS.items():
@@ -211,6 +232,10 @@ def table() -> str:
         rows.append((", ".join(names), REFUSE, FORWARD, why))
     rows.append((", ".join(COMMANDER_FORWARD), FORWARD, FORWARD, "housekeeping and reading the vehicle"))
     rows.append(("any other message", REFUSE, FORWARD, "not on the commander's allow-list"))
+    rows.append(("to the companion (component 191): COMMAND_*, SETUP_SIGNING", "UNSUPPORTED / refused",
+                 "UNSUPPORTED / refused", "its key comes from --signing-key only, never over a link"))
+    rows.append(("from a system other than the bound vehicle, on the vehicle link", "", "",
+                 "dropped and counted; a udpout link hears only its peer's address"))
     out = ["| message or command | from the commander | from a GCS (operator) | why |", "| --- | --- | --- | --- |"]
     out += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
     return "\n".join(out)

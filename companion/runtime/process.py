@@ -11,7 +11,9 @@ Config file (``--config FILE``, TOML; strict)::
     cmd_timeout = 0.5        # s of vehicle time without a nominal -> braking hold (QS_CMD_TMO)
     tlm_timeout = 0.5        # s of wall time without telemetry -> blind level hold (QS_TLM_TMO)
     lockstep_wait = 0.0      # s to wait for each tick's nominal when the plant runs in lockstep
-    allow = []               # bypass setpoints to let through, e.g. ["MANUAL_CONTROL"]
+    allow = []               # what the policy refuses but this vehicle needs, by message or MAV_CMD_* name,
+                             # e.g. ["MANUAL_CONTROL", "VISION_POSITION_ESTIMATE", "MAV_CMD_DO_REPOSITION"]
+    deny = []                # what it allows but this operator refuses, e.g. ["MAV_CMD_NAV_RETURN_TO_LAUNCH"]
 
     [[barrier]]              # as in scenario files (mavlink_msgs/scenario.py)
     kind = "lateral_position"
@@ -30,12 +32,11 @@ from mavlink_msgs.attitude import rotmat_to_euler
 from mavlink_msgs.dialect import COMP_ONBOARD_COMPUTER, mavlink
 from mavlink_msgs.link import Link, wait_any
 from mavlink_msgs.profile import ProfileError, _num, check_keys
-from mavlink_msgs.scenario import _barrier
 from mavlink_msgs.tlog import TlogWriter
 
 from ..law.config import KIND_CODES, BarrierSet
 from .core import BYPASS_SETPOINTS, GROUND, STATUSTEXT_MIN_GAP, VEHICLE, CompanionCore, CoreConfig
-from .policy import COMMANDER, GCS
+from .policy import COMMANDER, GCS, allow_error
 
 DEFAULT_VEHICLE = "udpout:127.0.0.1:14560"     # the bundled plant's default (udpin:127.0.0.1:14560)
 DEFAULT_COMMANDER = "udpout:127.0.0.1:14540"   # like PX4 SITL: MAVSDK listens on 14540
@@ -65,13 +66,15 @@ def load_config(path: str | None) -> tuple[CoreConfig, tuple]:
     check_keys(path, data, set(), {"companion", "barrier"})
     c = data.get("companion", {})
     w = f"{path} [companion]"
-    check_keys(w, c, set(), {"cmd_timeout", "tlm_timeout", "lockstep_wait", "allow"})
-    allow = c.get("allow", [])
-    if not isinstance(allow, list) or any(a not in BYPASS_SETPOINTS for a in allow):
-        raise ProfileError(f"{w}.allow: expected names from {list(BYPASS_SETPOINTS)}, got {allow!r}")
+    check_keys(w, c, set(), {"cmd_timeout", "tlm_timeout", "lockstep_wait", "allow", "deny"})
+    allow, deny = c.get("allow", []), c.get("deny", [])
+    for key, names in (("allow", allow), ("deny", deny)):
+        why = allow_error(names, mavlink)
+        if why:
+            raise ProfileError(f"{w}.{key}: {why}")
     cfg = CoreConfig(_num(f"{w}.cmd_timeout", c.get("cmd_timeout", 0.5), positive=True),
                      _num(f"{w}.tlm_timeout", c.get("tlm_timeout", 0.5), positive=True),
-                     _num(f"{w}.lockstep_wait", c.get("lockstep_wait", 0.0), nonneg=True), tuple(allow))
+                     _num(f"{w}.lockstep_wait", c.get("lockstep_wait", 0.0), nonneg=True), tuple(allow), tuple(deny))
     return cfg, parse_barriers(data.get("barrier", []), path)
 
 
@@ -189,7 +192,11 @@ class CompanionProcess:
         self.log(f"[companion] safe sent {c.safe_sent}, nominal {c.nominal}, intervened {c.intervened}, "
                  f"infeasible {c.infeasible}, holds {c.holds}/{c.blind_holds} blind, refused: bypass "
                  f"{c.refused_bypass} setpoint {c.refused_setpoint} target {c.wrong_target} policy "
-                 f"{c.refusals()} foreign system {c.foreign_system}; dropped: {_bad_text(b)}", file=sys.stderr)
+                 f"{c.refusals()} foreign system {c.foreign_system}; dropped: {_bad_text(b)}"
+                 + (f"; handler errors {self.handler_errors}" if self.handler_errors else "")
+                 + (f"; encode errors {self.encode_errors}" if self.encode_errors else "")
+                 + ("; refusals: " + ", ".join(f"{k} {n}" for k, n in sorted(c.refused.items())) if c.refused else ""),
+                 file=sys.stderr)
 
     def run(self) -> None:
         try:
