@@ -13,7 +13,8 @@ a read is not a write), before and after.  MAVProxy's own output and its tlog sa
 what went on the wire (which component the PARAM_SET addressed, whether it was signed).
 
 * (a) MAVProxy's DEFAULT settings (``param_ftp`` on, target component from the first autopilot HEARTBEAT,
-  i.e. 1:1), companion ``--allow-unsigned-params``.  MAVProxy keeps its parameters per (system, component)
+  i.e. 1:1), companion ``--signing-key KEYFILE``, MAVProxy ``signing key PASSPHRASE`` (the README's recipe).
+  MAVProxy keeps its parameters per (system, component)
   and ``param set`` refuses a name missing from the target's table ("Unable to find parameter"), so this
   passes only if the companion announces its QS_* parameters as PARAM_VALUEs from component 1 after the
   vehicle's parameter download and answers a PARAM_SET of a QS_* name addressed to 1:1 itself (from 1:1, so
@@ -295,11 +296,15 @@ def key_file(tmp_path: Path) -> Path:
 # -- (a) MAVProxy's defaults ---------------------------------------------------------------------------
 
 def test_mavproxy_defaults_param_set_reaches_the_companion(tmp_path):
-    """(a) MAVProxy with its default settings: after its parameter download it finds QS_LP_LIM1 under the
-    vehicle's component 1, ``param set QS_LP_LIM1 2.5`` changes the companion's value (read back by the
-    second GCS from 1:191), and MAVProxy sees the set confirmed."""
-    with rig(tmp_path, "--allow-unsigned-params") as (procs, reader, mp_port):
+    """(a) MAVProxy with its default settings and the companion's passphrase (``signing key``, the README's
+    recipe): after its parameter download it finds QS_LP_LIM1 under the vehicle's component 1, ``param set
+    QS_LP_LIM1 2.5`` changes the companion's value (read back by the second GCS from 1:191), and MAVProxy sees
+    the set confirmed."""
+    with rig(tmp_path, "--signing-key", str(key_file(tmp_path))) as (procs, reader, mp_port):
         mp = MAVProxy(procs, tmp_path, mp_port)
+        mp.require(r"Waiting for heartbeat", 10, "it did not open its link")
+        mp.send(f"signing key {PASSPHRASE}")      # the README's recipe: defaults + the companion's passphrase
+        mp.require(r"Setup signing key", 5, "the signing module did not take the key")
         mp.require(r"online system 1\b", 10, "it found no vehicle")
         m = mp.require(r"Received (\d+) parameters", 30, "its parameter download did not finish")
         download_s = time.monotonic() - mp.t0

@@ -812,12 +812,12 @@ class CompanionCore:
         out = []
         if why:
             self.counters.params_refused += 1
-            out += self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {why}")
+            out += self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {why}", component=comp)
         else:
             self.counters.params_set += 1
             for note in self.barriers.adjustments():
                 if note not in before:       # what the new configuration makes the law enforce beyond it
-                    out += self._say(mavlink.MAV_SEVERITY_NOTICE, f"adjusted: {note}")
+                    out += self._say(mavlink.MAV_SEVERITY_NOTICE, f"adjusted: {note}", component=comp)
         # The protocol answers a PARAM_SET with the value now in force (the old one if refused).
         return out + [self._param_out(name, comp)]
 
