@@ -286,3 +286,58 @@ def test_the_readme_shows_the_policy_table():
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert policy.table() in readme, "README's policy table differs from companion/runtime/policy.py: paste " \
                                      "`python -c 'from companion.runtime.policy import table; print(table())'`"
+
+
+def test_links_drop_bad_and_replayed_signatures_and_optionally_the_unsigned(tmp_path):
+    """Real loopback sockets: a companion-side link with a key hands on good signatures marked signed, drops bad
+    and replayed ones (counted), and with require_signed drops unsigned frames too; a udpout link hears only its
+    peer."""
+    import socket
+    import time
+
+    from mavlink_msgs.link import Link
+
+    key = passphrase_to_key("k")
+
+    def dropped(link):
+        return link.stats.bad_signature + link.stats.replayed + link.stats.unsigned + link.stats.foreign
+
+    def received(link, frames, sender):
+        before = dropped(link)
+        for f in frames:
+            sender.sendto(f, link.local_address)
+        got, t_end = [], time.monotonic() + 2.0
+        while len(got) + dropped(link) - before < len(frames) and time.monotonic() < t_end:
+            link.wait(0.05)
+            got += link.recv()
+        return got
+
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender.bind(("127.0.0.1", 0))
+    try:
+        good = signed_frame(key)
+        frames = [good, good, signed_frame(passphrase_to_key("other")),
+                  qs_set("QS_LP_LIM1", 1.0).pack(new_encoder(255, 190))]
+        with Link("udpin:127.0.0.1:0", signing_key=key) as lk:
+            got = received(lk, frames, sender)
+            assert [r.signed for r in got] == [True, False]            # the good frame; the unsigned one
+            assert (lk.stats.replayed, lk.stats.bad_signature) == (1, 1)
+        with Link("udpin:127.0.0.1:0", signing_key=key, require_signed=True) as lk:
+            got = received(lk, [signed_frame(key, ts=now_ticks() + 5), frames[3]], sender)
+            assert [r.signed for r in got] == [True] and lk.stats.unsigned == 1
+        peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        peer.bind(("127.0.0.1", 0))
+        with peer, Link(f"udpout:127.0.0.1:{peer.getsockname()[1]}") as lk:
+            got = received(lk, [frames[3]], sender)                    # a stranger, not its peer
+            assert got == [] and lk.stats.foreign == 1
+            got = received(lk, [frames[3]], peer)
+            assert len(got) == 1
+    finally:
+        sender.close()
+
+
+def test_the_banner_says_who_may_write_the_barriers():
+    from companion.runtime.process import banner
+    for writes, text in (("none", "read-only"), ("unsigned", "UNSIGNED"), ("signed", "only by signed GCS messages")):
+        core = CompanionCore(PROFILE, BarrierSet(PROFILE, SCN.barriers), CoreConfig(param_writes=writes))
+        assert text in banner(core, "v", "c", ["g"])
