@@ -189,16 +189,7 @@ def cmd_fly(args) -> int:
         link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
     except OSError as e:
         raise ValueError(f"--connect {args.connect}: {e}") from None
-    operator = None
-    if args.operator:
-        from mavlink_msgs.signing import key_from_file
-        key = key_from_file(args.signing_key)[0] if args.signing_key else None
-        try:      # the operator's identity, as a GCS (MAVProxy's 255/190)
-            operator = Link(args.operator, 255, 190, signing_key=key)
-        except OSError as e:
-            raise ValueError(f"--operator {args.operator}: {e}") from None
-    elif args.signing_key:
-        raise ValueError("--signing-key signs the --operator link: give --operator CONN too")
+    operator = _operator_link(args)
     with link:
         if not args.quiet:
             rate = "every telemetry tick" if args.rate_hz is None else f"{args.rate_hz:g} Hz of vehicle time"
@@ -210,6 +201,21 @@ def cmd_fly(args) -> int:
         finally:
             if operator is not None:
                 operator.close()
+
+
+def _operator_link(args):
+    """fly's --operator link (as a GCS, MAVProxy's 255/190), signed with --signing-key; None without one."""
+    from mavlink_msgs.link import Link
+    from mavlink_msgs.signing import key_from_file
+    if not args.operator:
+        if args.signing_key:
+            raise ValueError("--signing-key signs the --operator link: give --operator CONN too")
+        return None
+    key = key_from_file(args.signing_key)[0] if args.signing_key else None
+    try:
+        return Link(args.operator, 255, 190, signing_key=key)
+    except OSError as e:
+        raise ValueError(f"--operator {args.operator}: {e}") from None
 
 
 def cmd_identify(args) -> int:
@@ -233,16 +239,6 @@ def cmd_identify(args) -> int:
         link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
     except OSError as e:
         raise ValueError(f"--connect {args.connect}: {e}") from None
-    operator = None
-    if args.operator:
-        from mavlink_msgs.signing import key_from_file
-        key = key_from_file(args.signing_key)[0] if args.signing_key else None
-        try:      # the operator's identity, as a GCS (MAVProxy's 255/190)
-            operator = Link(args.operator, 255, 190, signing_key=key)
-        except OSError as e:
-            raise ValueError(f"--operator {args.operator}: {e}") from None
-    elif args.signing_key:
-        raise ValueError("--signing-key signs the --operator link: give --operator CONN too")
     with link:
         if not args.quiet:
             print(f"identify: on {args.connect} as {pilot.SYSTEM_ID}/{pilot.COMPONENT_ID}, base profile {base.name!r}, "

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import subprocess
 import sys
 import time
@@ -132,13 +131,7 @@ class Reader:
 
 # -- MAVProxy ----------------------------------------------------------------------------------------
 
-def mavproxy_path() -> str:
-    cand = Path(sys.executable).parent / "mavproxy.py"
-    found = str(cand) if cand.exists() else shutil.which("mavproxy.py")
-    if not found:
-        pytest.fail("mavproxy.py not found next to the interpreter nor on PATH; MAVProxy is in pyproject's "
-                    "test extras (pip install -e '.[test]')", pytrace=False)
-    return found
+from test_real_clients import mavproxy_path  # noqa: E402 -- one way to find MAVProxy
 
 
 class MAVProxy:
@@ -295,6 +288,20 @@ def key_file(tmp_path: Path) -> Path:
 
 # -- (a) MAVProxy's defaults ---------------------------------------------------------------------------
 
+def set_and_stop(mp: MAVProxy, reader, procs: ProcGroup):
+    """``param set QS_LP_LIM1 2.5`` typed in MAVProxy: (reader's value after, MAVProxy shows it, seconds, MAVProxy's
+    whole output, its output since the set, the PARAM_SETs on its wire, the companion's stderr)."""
+    mark = mp.mark()
+    t_set = time.monotonic()
+    mp.send(f"param set {PARAM} {NEW}")
+    after = reader.read_until(PARAM, NEW, timeout=5.0)
+    confirmed = mp.show_until(rf"^(?:\S+> )*{PARAM}\s+2\.5\s*$", 3.0)
+    set_s = time.monotonic() - t_set
+    full = mp.output()
+    mp.stop()
+    return after, confirmed, set_s, full, full[mark:], param_sets(mp), companion_stderr(procs)
+
+
 def test_mavproxy_defaults_param_set_reaches_the_companion(tmp_path):
     """(a) MAVProxy with its default settings and the companion's passphrase (``signing key``, the README's
     recipe): after its parameter download it finds QS_LP_LIM1 under the vehicle's component 1, ``param set
@@ -312,17 +319,7 @@ def test_mavproxy_defaults_param_set_reaches_the_companion(tmp_path):
         # The companion's QS_* announcement follows the vehicle's last PARAM_VALUE: give it a moment to land
         # in MAVProxy's table (what an operator's 'param show' would show) -- the set is typed either way.
         found = mp.show_until(rf"^(?:\S+> )*{PARAM}\s+2(\.0*)?\s*$", 3.0)
-        mark = mp.mark()
-        t_set = time.monotonic()
-        mp.send(f"param set {PARAM} {NEW}")
-        after = reader.read_until(PARAM, NEW, timeout=5.0)
-        confirmed = mp.show_until(rf"^(?:\S+> )*{PARAM}\s+2\.5\s*$", 3.0)
-        set_s = time.monotonic() - t_set
-        full = mp.output()
-        out = full[mark:]
-        mp.stop()
-        sets = param_sets(mp)
-        stderr = companion_stderr(procs)
+        after, confirmed, set_s, full, out, sets, stderr = set_and_stop(mp, reader, procs)
     print(f"\nMAVProxy defaults: download {download_s:.1f} s ({m.group(1)} parameters, "
           f"{'after the FTP timeout' if via_ftp_timeout else 'no FTP timeout'}), {PARAM} in its table before the "
           f"set: {bool(found)}, after the set: reader {after}, MAVProxy shows 2.5: {bool(confirmed)} "
@@ -360,17 +357,7 @@ def test_mavproxy_signed_param_set_is_accepted(tmp_path):
         mp.send(f"signing key {PASSPHRASE}")
         mp.require(r"Setup signing key", 5, "the signing module did not take the key")
         m = mp.require(r"Received (\d+) parameters", 15, "its parameter download did not finish")
-        mark = mp.mark()
-        t_set = time.monotonic()
-        mp.send(f"param set {PARAM} {NEW}")
-        after = reader.read_until(PARAM, NEW, timeout=5.0)
-        confirmed = mp.show_until(rf"^(?:\S+> )*{PARAM}\s+2\.5\s*$", 3.0)
-        set_s = time.monotonic() - t_set
-        full = mp.output()
-        out = full[mark:]
-        mp.stop()
-        sets = param_sets(mp)
-        stderr = companion_stderr(procs)
+        after, confirmed, set_s, full, out, sets, stderr = set_and_stop(mp, reader, procs)
     print(f"\nMAVProxy signed: {m.group(1)} parameters from 1:{COMPANION}; after the set: reader {after}, "
           f"MAVProxy shows 2.5: {bool(confirmed)} ({set_s:.1f} s); PARAM_SETs signed "
           f"{[signed(s) for s in sets]}; MAVProxy after the set: {out.strip()[-300:]!r}")
