@@ -98,6 +98,16 @@ def test_the_commanders_commands(what, msg, allowed):
         assert acks(out) == [] and core.counters.refusals() == 0
 
 
+def test_command_int_is_judged_like_command_long():
+    """DO_REPOSITION goes as COMMAND_INT (lat/lon in x, y): refused with its ACK, arming allowed."""
+    core = core_with_vehicle()
+    out = send(core, M.MAVLink_command_int_message(1, 1, 6, 192, 0, 0, -1, 1, 0, math.nan, 473977418, 85455939,
+                                                   10.0))
+    assert not forwarded(out) and acks(out) == [M.MAV_RESULT_DENIED]
+    assert core.counters.refused == {"MAV_CMD_DO_REPOSITION": 1}
+    assert forwarded(send(core, M.MAVLink_command_int_message(1, 1, 0, 400, 0, 0, 1, 0, 0, 0, 0, 0, 0)))
+
+
 def test_the_operator_keeps_its_overrides():
     """From a GCS link the same commands go to the vehicle: disarm in flight, termination, any mode."""
     core = core_with_vehicle()

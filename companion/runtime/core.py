@@ -652,9 +652,9 @@ class CompanionCore:
             return self._refuse(msg, Verdict(REFUSE, f"the vehicle is system {self.system_id}",
                                              f"{mtype} for system {msg.target_system}"), role, now)
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
-            v = command_verdict(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
-                                              msg.param6, msg.param7), role, self.vehicle_view(now), mavlink,
-                                self.cfg.allow, self.cfg.deny)
+            tail = (msg.param5, msg.param6, msg.param7) if mtype == "COMMAND_LONG" else (msg.x, msg.y, msg.z)
+            v = command_verdict(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, *tail), role,
+                                self.vehicle_view(now), mavlink, self.cfg.allow, self.cfg.deny)
         elif mtype == "SET_MODE" and role == COMMANDER and "SET_MODE" not in self.cfg.allow + self.cfg.deny:
             v = mode_verdict(self.dialect, msg.base_mode, msg.custom_mode)
         else:
