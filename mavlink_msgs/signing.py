@@ -61,6 +61,11 @@ def key_from_file(path: str) -> tuple[bytes, list[str]]:
             return bytes.fromhex(line), warnings
         except ValueError:
             pass
+    if any(c.isspace() for c in line) or not line.isascii():
+        # MAVProxy's `signing key` takes one word: with a space the two sides would hold different keys and
+        # every signed frame would be dropped as a bad signature.
+        raise SigningKeyError(f"signing key {path!r}: the passphrase must be one ASCII word (MAVProxy's "
+                              f"'signing key PASSPHRASE' takes one), or 64 hex digits")
     return passphrase_to_key(line), warnings
 
 

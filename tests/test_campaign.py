@@ -138,11 +138,15 @@ def test_twenty_flights_on_a_local_cluster_each_row_once_judged_and_replayable(f
 
 
 def test_the_same_seed_gives_the_same_table(flown, tmp_path):
+    """Flight i is the draw (seed, i) whatever n and the workers: the first 6 flights again, on 1 worker instead
+    of 2, give the same 6 rows."""
     out, _ = flown
-    p = run_cli("--n", "20", "--seed", "3", "--out", str(tmp_path / "again"), "--workers", "1",
+    p = run_cli("--n", "6", "--seed", "3", "--out", str(tmp_path / "again"), "--workers", "1",
                 "--duration", DURATION, "--quiet")
     assert p.returncode == 0, p.stderr
-    assert same_rows(read_table(out / "flights.parquet"), read_table(tmp_path / "again" / "flights.parquet"))
+    first = [r for r in read_table(out / "flights.parquet") if r["flight"] < 6]
+    assert len(first) == 6
+    assert same_rows(first, read_table(tmp_path / "again" / "flights.parquet"))
 
 
 def test_a_worker_killed_mid_campaign_still_yields_every_row_exactly_once(flown, tmp_path):

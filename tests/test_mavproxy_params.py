@@ -20,8 +20,8 @@ what went on the wire (which component the PARAM_SET addressed, whether it was s
   vehicle's parameter download and answers a PARAM_SET of a QS_* name addressed to 1:1 itself (from 1:1, so
   that MAVProxy's set is confirmed).  The plant has no MAVLink FTP: MAVProxy's FTP request times out after
   ~11 s and it falls back to PARAM_REQUEST_LIST (the download takes ~12.5 s from its start).
-* (b) companion ``--signing-key KEYFILE`` (a passphrase), MAVProxy ``signing key PASSPHRASE``: the signed
-  PARAM_SET is accepted.
+* (b) a signed set addressed to the companion's component, mid-flight, is tests/test_real_clients.py's
+  MAVProxy test.
 * (c) the same companion, MAVProxy without the key: the unsigned PARAM_SET is refused; the value stays 2.0,
   the companion says "QS: refused ..." by STATUSTEXT (MAVProxy prints it as "AP: QS: refused ...") and on
   its stderr.
@@ -348,27 +348,6 @@ def mavproxy_on_companion(procs: ProcGroup, tmp_path: Path, mp_port: int) -> MAV
                     "--cmd=set param_ftp 0")
 
 
-def test_mavproxy_signed_param_set_is_accepted(tmp_path):
-    """(b) Companion with ``--signing-key`` (a passphrase file), MAVProxy ``signing key PASSPHRASE``: its
-    signed ``param set QS_LP_LIM1 2.5`` is accepted (read back unsigned by the second GCS)."""
-    with rig(tmp_path, "--signing-key", str(key_file(tmp_path))) as (procs, reader, mp_port):
-        mp = mavproxy_on_companion(procs, tmp_path, mp_port)
-        mp.require(r"Waiting for heartbeat", 10, "it did not open its link")
-        mp.send(f"signing key {PASSPHRASE}")
-        mp.require(r"Setup signing key", 5, "the signing module did not take the key")
-        m = mp.require(r"Received (\d+) parameters", 15, "its parameter download did not finish")
-        after, confirmed, set_s, full, out, sets, stderr = set_and_stop(mp, reader, procs)
-    print(f"\nMAVProxy signed: {m.group(1)} parameters from 1:{COMPANION}; after the set: reader {after}, "
-          f"MAVProxy shows 2.5: {bool(confirmed)} ({set_s:.1f} s); PARAM_SETs signed "
-          f"{[signed(s) for s in sets]}; MAVProxy after the set: {out.strip()[-300:]!r}")
-    assert sets and all(signed(s) for s in sets), "MAVProxy's PARAM_SET was not signed (the test's premise)"
-    assert "Unable to find parameter" not in out, full[-3000:]
-    assert after == NEW, (f"the companion's {PARAM} is {after} after MAVProxy's signed PARAM_SET (want {NEW})\n"
-                          f"MAVProxy output after the set:\n{out[-2000:]}\ncompanion stderr:\n{stderr[-2000:]}")
-    assert confirmed, f"MAVProxy never showed {PARAM} = {NEW}:\n{out[-2000:]}"
-    assert not re.search(r"QS: refused", out), out
-
-
 # -- (c) unsigned, refused -----------------------------------------------------------------------------
 
 def test_mavproxy_unsigned_param_set_is_refused(tmp_path):
@@ -383,7 +362,6 @@ def test_mavproxy_unsigned_param_set_is_refused(tmp_path):
         # MAVProxy sends a PARAM_SET up to 3 times, 1 s apart, until a PARAM_VALUE carries the value; then it
         # prints "Failed to set NAME to VALUE (invalid returned value V | no PARAM_VALUE received)".
         said = mp.wait_for(r"AP: QS: refused.*$", 5.0, since=mark)
-        gave_up = mp.wait_for(rf"Failed to set {PARAM}.*$", 6.0, since=mark)
         after = reader.read(PARAM, timeout=3.0)
         full = mp.output()
         out = full[mark:]
@@ -393,7 +371,7 @@ def test_mavproxy_unsigned_param_set_is_refused(tmp_path):
         stderr = companion_stderr(procs)
     print(f"\nMAVProxy unsigned: {m.group(1)} parameters from 1:{COMPANION}; after the set: reader {after}; "
           f"{len(sets)} PARAM_SETs (signed {[signed(s) for s in sets]}); MAVProxy printed "
-          f"{said.group(0) if said else None!r}, {gave_up.group(0) if gave_up else None!r}; STATUSTEXTs {texts}")
+          f"{said.group(0) if said else None!r}; STATUSTEXTs {texts}")
     assert sets and not any(signed(s) for s in sets), "MAVProxy's PARAM_SET was signed (the test's premise)"
     assert after == CONFIGURED, (f"the companion's {PARAM} is {after} after an UNSIGNED PARAM_SET "
                                  f"(want it kept at {CONFIGURED})\ncompanion stderr:\n{stderr[-2000:]}")

@@ -42,6 +42,7 @@ from functools import partial
 from pathlib import Path
 
 import pytest
+from mavlink_msgs.signing import is_signed
 from procs import ProcGroup, free_udp_port
 
 TOL = 0.005               # m, see the module docstring
@@ -255,16 +256,20 @@ def read_tlog(path: Path) -> list:
 
 
 def test_mavproxy_reads_and_sets_companion_parameters(tmp_path):
-    """MAVProxy (headless, commands piped on stdin) fetches and shows the companion's QS_* parameters and
-    sets QS_LP_LIM1 2 -> 1 m mid-flight (one PARAM_SET) while ``fly`` pushes toward x = 5 m: the next safe
-    commands turn back, and the truth settles within the new limit.  STATUSTEXT and NAMED_VALUE_FLOAT from
-    the companion (1:191) reach MAVProxy (its tlog)."""
+    """MAVProxy (headless, commands piped on stdin) fetches and shows the companion's QS_* parameters and,
+    signed with the companion's key (``signing key PASSPHRASE``), sets QS_LP_LIM1 2 -> 1 m mid-flight (one
+    PARAM_SET) while ``fly`` pushes toward x = 5 m: the next safe commands turn back, and the truth settles
+    within the new limit.  STATUSTEXT and NAMED_VALUE_FLOAT from the companion (1:191) reach MAVProxy (its
+    tlog).  (tests/test_mavproxy_params.py: MAVProxy's defaults, and an unsigned set refused.)"""
     mavproxy = mavproxy_path()
     scn, truth, tlog = scenario_file(tmp_path), tmp_path / "truth.csv", tmp_path / "mavproxy.tlog"
     commander, gcs = free_udp_port(), free_udp_port()
     with Procs(tmp_path) as procs:
         vport = start_plant(procs, scn, truth)
-        start_companion(procs, scn, vport, commander, gcs, "--allow-unsigned-params")
+        key = tmp_path / "signing.key"
+        key.write_text("operator-passphrase\n")
+        key.chmod(0o600)
+        start_companion(procs, scn, vport, commander, gcs, "--signing-key", str(key))
         procs.start("fly", [sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{commander}",
                             "--scenario", str(scn), "--rate-hz", "50", "--duration", "60"])
         # Not --daemon / --non-interactive: MAVProxy 1.8 then never reads stdin.  Piped stdin, no TTY, works.
@@ -277,6 +282,8 @@ def test_mavproxy_reads_and_sets_companion_parameters(tmp_path):
             mp.proc.stdin.write(cmd + "\n")
             mp.proc.stdin.flush()
 
+        send("signing key operator-passphrase")
+        mp.wait_for(r"Setup signing key", 10)
         mp.wait_for(r"Received \d+ parameters", 20)      # its own fetch on connecting
         send("param fetch")
         mp.wait_for(r"(?s)Requested parameter list.*Received \d+ parameters", 10)
@@ -313,6 +320,7 @@ def test_mavproxy_reads_and_sets_companion_parameters(tmp_path):
     # The round trip, on MAVProxy's own clock (its tlog stamps what it sends and what it receives).
     ps = [m for m in msgs if m.get_type() == "PARAM_SET" and m.param_id == "QS_LP_LIM1"]
     assert len(ps) == 1 and ps[0].target_component == 191 and ps[0].param_value == 1.0
+    assert is_signed(bytes(ps[0].get_msgbuf())), "MAVProxy's PARAM_SET was not signed (the test's premise)"
     ack = next(m for m in pv if m.param_id == "QS_LP_LIM1" and m.param_value == 1.0 and m._timestamp >= ps[0]._timestamp)
     rtt = ack._timestamp - ps[0]._timestamp
     req = [m for m in msgs if m.get_type() == "PARAM_REQUEST_LIST" and m.get_srcSystem() == 255][-1]

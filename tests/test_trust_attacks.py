@@ -477,7 +477,7 @@ def test_spoofed_vehicle_strangers_and_commander_writes(procs, rigs, scenario, t
 
 # -- flight 3: signed writes ------------------------------------------------------------------------------
 
-PASSPHRASE = "trust attack test passphrase"
+PASSPHRASE = "trust-attack-test-passphrase"
 
 
 def signer(key: bytes, sysid: int = 255, compid: int = 190) -> apm.MAVLink:

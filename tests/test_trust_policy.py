@@ -277,9 +277,12 @@ def test_a_forged_frame_cannot_lock_the_genuine_sender_out():
 
 def test_key_files(tmp_path):
     p = tmp_path / "k"
-    p.write_text("my passphrase\n")
+    p.write_text("my-passphrase\n")
     p.chmod(0o600)
-    assert key_from_file(str(p)) == (hashlib.sha256(b"my passphrase").digest(), [])
+    assert key_from_file(str(p)) == (hashlib.sha256(b"my-passphrase").digest(), [])
+    p.write_text("two words\n")
+    with pytest.raises(SigningKeyError, match="one ASCII word"):
+        key_from_file(str(p))
     p.write_text("ab" * 32)
     assert key_from_file(str(p))[0] == bytes.fromhex("ab" * 32)
     p.chmod(0o644)
