@@ -942,3 +942,12 @@ def test_a_flood_on_a_ground_socket_does_not_starve_the_vehicle_loop(procs, rigs
     assert sent >= 10_000
     assert not first_text(rig.gcs, "telemetry silent", t0) and not first_text(rig.cmdr, "telemetry silent", t0)
     assert max(gaps) < 0.1, max(gaps)       # 10 telemetry ticks: measured 17 ms (229 ms unbounded, 1.7 s unthrottled)
+
+
+def test_a_companion_restarted_beside_a_flying_vehicle_commands_again():
+    """Real processes: a real-time plant flying unified with fly, the companion launched and killed three times
+    (bench part 7); every launch commands again (its 'first safe command N s after launch' line)."""
+    from companion.tools.bench import bench_startup
+    res = bench_startup(3)
+    print(f"\nstart-up: {res}")
+    assert res["commanded"] == 3 and res["failed"] == 0, res

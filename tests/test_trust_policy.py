@@ -354,3 +354,24 @@ def test_the_banner_says_who_may_write_the_barriers():
     for writes, text in (("none", "read-only"), ("unsigned", "UNSIGNED"), ("signed", "only by signed GCS messages")):
         core = CompanionCore(PROFILE, BarrierSet(PROFILE, SCN.barriers), CoreConfig(param_writes=writes))
         assert text in banner(core, "v", "c", ["g"])
+
+
+def test_before_the_vehicle_is_known_commands_are_rejected_for_now_and_its_heartbeat_is_asked_for():
+    """A restarted companion knows nothing of the vehicle until its HEARTBEAT: it asks for one at once
+    (REQUEST_MESSAGE 0, every 0.2 s) instead of waiting up to a second, and a mode change or a disarm meanwhile is
+    TEMPORARILY_REJECTED (a client retries) rather than DENIED (measured: fly gave up re-entering OFFBOARD) or
+    forwarded (a disarm in flight during the restart)."""
+    core = CompanionCore(PROFILE, BarrierSet(PROFILE, SCN.barriers), CoreConfig())
+    asks = [o.msg for t in (0.0, 0.05, 0.21, 0.3, 0.42) for o in core.tick(t)
+            if o.to == VEHICLE and o.msg is not None and o.msg.get_type() == "COMMAND_LONG"]
+    assert [(m.command, m.param1) for m in asks] == [(M.MAV_CMD_REQUEST_MESSAGE, 0.0)] * 3
+    for msg in (cmd(176, 1.0, 6.0), cmd(400, 0.0)):
+        out = send(core, msg)
+        assert not forwarded(out) and acks(out) == [M.MAV_RESULT_TEMPORARILY_REJECTED]
+    m, raw = parsed(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 129, 6 << 16, 4, 3),
+                    new_encoder(1, 1))
+    core.from_vehicle(m, raw, 0.5)
+    assert not [o for t in (0.7, 1.0) for o in core.tick(t) if o.msg is not None
+                and o.msg.get_type() == "COMMAND_LONG" and o.msg.command == M.MAV_CMD_REQUEST_MESSAGE]
+    assert forwarded(send(core, cmd(176, 1.0, 6.0)))
+

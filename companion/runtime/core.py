@@ -69,6 +69,7 @@ AIRBORNE_SPEED = 0.3         # m/s: without a landed state the vehicle counts as
 FTP_QUIET = 1.0              # s after the vehicle's last MAVLink FTP frame: a parameter download has ended
 NAMED_VALUE_PERIOD = 0.25    # s: barrier h at 4 Hz ("a few Hz")
 HEARTBEAT_PERIOD = 1.0
+HEARTBEAT_ASK_PERIOD = 0.2   # s between requests for the vehicle's HEARTBEAT until the first arrives
 INTERVENE_QUIET = 0.5        # s without intervening before "stopped intervening" is said
 STATUSTEXT_MIN_GAP = 1.0     # s between repeats of one kind of complaint
 HOLD_LATCH_SPEED = 0.3       # m/s: below it the braking hold latches its hold point
@@ -188,11 +189,12 @@ class CompanionCore:
         self.counters = CoreCounters()
         self.system_id = self.cfg.vehicle_system or 1   # bound: the configured one, or the first autopilot's
         self.bound = self.cfg.vehicle_system is not None
-        self.armed = False
+        self.armed: bool | None = None        # None until the vehicle's HEARTBEAT says
         self._landed: tuple[int, float] | None = None   # (EXTENDED_SYS_STATE landed_state, wall time)
         self._vehicle_param_count: int | None = None    # from the vehicle's PARAM_VALUEs
         self._announce_due = False          # announce QS_* as the vehicle's (component 1) once its count is known
         self._last_ftp: float | None = None  # wall time of the vehicle's newest MAVLink FTP frame
+        self._next_hb_ask = 0.0
         self.autopilot: int | None = None
         # Vehicle dialect, from the autopilot's HEARTBEAT: "px4" | "ardupilot" | "generic".  ArduCopter
         # reads SET_ATTITUDE_TARGET.thrust as a climb-rate demand unless GUID_OPTIONS bit 3 makes it
@@ -685,7 +687,10 @@ class CompanionCore:
                         key=f"refused {key}", now=now, component=comp)
         ss, sc = msg.get_srcSystem(), msg.get_srcComponent()
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
-            out.append(Out(GROUND, msg=command_ack(msg.command, mavlink.MAV_RESULT_DENIED, ss, sc), component=comp))
+            # Not known yet (no vehicle HEARTBEAT, e.g. just restarted): TEMPORARILY_REJECTED, so that the client
+            # retries (MAVSDK and fly do) instead of giving up on a DENIED.
+            result = mavlink.MAV_RESULT_TEMPORARILY_REJECTED if v.retry else mavlink.MAV_RESULT_DENIED
+            out.append(Out(GROUND, msg=command_ack(msg.command, result, ss, sc), component=comp))
         elif mtype in MISSION_UPLOADS:
             out.append(Out(GROUND, component=comp, msg=mavlink.MAVLink_mission_ack_message(
                 ss, sc, mavlink.MAV_MISSION_DENIED, getattr(msg, "mission_type", 0))))
@@ -871,6 +876,14 @@ class CompanionCore:
                 out += self._say(mavlink.MAV_SEVERITY_CRITICAL, "could not set the vehicle's offboard-loss failsafe ("
                                  + ", ".join(self._failsafe_want) + "): if this companion stops, it may coast")
                 self._failsafe_want = {}
+        if self.autopilot is None and now >= self._next_hb_ask:
+            # Until the vehicle's HEARTBEAT (its dialect, mode, armed state) nothing can be made safe: ask for one
+            # (REQUEST_MESSAGE 0; PX4, ArduPilot and the plant answer) rather than wait up to its 1 s period --
+            # a restarted companion is commanding again that much sooner.
+            self._next_hb_ask = now + HEARTBEAT_ASK_PERIOD
+            out.append(Out(VEHICLE, msg=mavlink.MAVLink_command_long_message(
+                self.cfg.vehicle_system or 0, 0, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                float(mavlink.MAVLINK_MSG_ID_HEARTBEAT), 0, 0, 0, 0, 0, 0)))
         if self.dialect == "ardupilot" and not self.thrust_ok and now >= self._next_guid_query:
             self._next_guid_query = now + 2.0
             out += self._guid_query()

@@ -93,13 +93,14 @@ class Verdict:
     action: str              # FORWARD | SAFE | REFUSE
     reason: str = ""
     key: str = ""            # what it is, for counters and the allow-list ("MAV_CMD_DO_REPOSITION", "MISSION_ITEM")
+    retry: bool = False      # refused only until the vehicle is known: answered TEMPORARILY_REJECTED, not DENIED
 
 
 @dataclass(frozen=True)
 class VehicleView:
     """What the policy needs to know of the vehicle (the core fills it in)."""
     dialect: str | None = None       # "px4" | "ardupilot" | "generic" | None (no HEARTBEAT yet)
-    armed: bool = False
+    armed: bool | None = None        # None: no HEARTBEAT yet (taken as armed: a restart must not open a window)
     airborne: bool | None = None     # None: not known
     stream_ids: tuple[int, ...] = (30, 31, 32)   # ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED
 
@@ -149,6 +150,8 @@ def mode_verdict(dialect: str | None, base_mode: int, custom_mode: int, px4_sub:
         if name is not None:
             return Verdict(FORWARD, name, f"mode {name}")
         return Verdict(REFUSE, f"ArduCopter mode {custom_mode} leaves the filter's control", f"mode {custom_mode}")
+    if dialect is None:
+        return Verdict(REFUSE, "no vehicle HEARTBEAT yet: its modes are not known (retry)", "mode", retry=True)
     return Verdict(REFUSE, "the vehicle's modes are not known (no PX4/ArduPilot HEARTBEAT)", "mode")
 
 
@@ -176,6 +179,9 @@ def command_verdict(command: int, params: tuple[float, ...], role: str, vehicle:
             return Verdict(REFUSE, f"param1 {params[0]!r} is neither arm (1) nor disarm (0)", name)
         if p2 == DISARM_FORCE:
             return Verdict(REFUSE, "a forced disarm stops the motors wherever the vehicle is", name)
+        if vehicle.armed is None:
+            return Verdict(REFUSE, "no vehicle HEARTBEAT yet: not known to be on the ground (retry)", name,
+                           retry=True)
         if vehicle.armed and vehicle.airborne is not False:
             where = "in flight" if vehicle.airborne else "while it is not known to be on the ground"
             return Verdict(REFUSE, f"disarm {where}: the vehicle would fall", name)
@@ -184,7 +190,7 @@ def command_verdict(command: int, params: tuple[float, ...], role: str, vehicle:
         if p1 is None or p2 is None:
             return Verdict(REFUSE, f"mode {params[:2]!r} is not a number", name)
         v = mode_verdict(vehicle.dialect, p1, p2, (p3 or 0) if vehicle.dialect == "px4" else None)
-        return Verdict(v.action, v.reason, name if v.action == FORWARD else f"{name} ({v.key})")
+        return Verdict(v.action, v.reason, name if v.action == FORWARD else f"{name} ({v.key})", v.retry)
     if name == "MAV_CMD_SET_MESSAGE_INTERVAL":
         if p1 is None or p1 in vehicle.stream_ids:
             return Verdict(REFUSE, f"message {params[0]!r} is a stream the safety loop runs on (or no id)", name)

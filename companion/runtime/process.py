@@ -22,6 +22,7 @@ Config file (``--config FILE``, TOML; strict)::
 """
 from __future__ import annotations
 
+import os
 import struct
 import sys
 import time
@@ -102,6 +103,7 @@ class CompanionProcess:
         self._next_bad_say = 0.0
         self.encode_errors = 0
         self.handler_errors = 0
+        self._commanding_said = False
         self.running = True
 
     def dispatch(self, outs) -> None:
@@ -145,6 +147,10 @@ class CompanionProcess:
                 self.dispatch(self._guarded(self.core.from_ground, r, now, role, r.signed))
         self.dispatch(self.core.decide(time.monotonic()))
         self.dispatch(self.core.tick(time.monotonic()))
+        if not self._commanding_said and self.core.counters.safe_sent:
+            self._commanding_said = True      # the start-up figure an operator restarting us wants
+            self.log(f"[companion] commanding: first safe command {since_launch():.2f} s after launch",
+                     file=sys.stderr)
         self._say_bad_input(now)
         for text in self.core.notes:                 # the operator reads what the GCS reads
             self.log(f"[companion] {text}", file=sys.stderr)
@@ -210,6 +216,21 @@ class CompanionProcess:
                 self.tlog.close()
             if self.records:
                 self.records.close()
+
+
+def since_launch() -> float:
+    """Wall seconds since this process was started (Linux: /proc; else since this module was imported)."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return time.monotonic() - _IMPORTED
+
+
+_IMPORTED = time.monotonic()
 
 
 def _bad_text(b: dict[str, int]) -> str:

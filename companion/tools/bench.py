@@ -570,6 +570,71 @@ def bench_campaign(n: int, duration: float, workers=(1, 2)) -> dict:
 # ------------------------------------------------------------------------------------------------
 
 
+# ------------------------------------------------------------------------------------------------
+# 7. Start-up: a companion launched (or restarted) beside a flying vehicle, until its first safe command
+
+
+STARTUP_SCENARIO = "unified"      # every barrier kind the paper flies: the core a user would start
+
+
+def bench_startup(runs: int) -> dict:
+    """Launch the companion ``runs`` times beside a real-time plant and a running ``fly`` (each launch after the
+    previous one was killed: a restart); its own "first safe command N s after launch" line, from the process's
+    start time (runtime/process.since_launch).  The vehicle's offboard-loss hold is engaged between runs, as after
+    a real crash."""
+    from .demo import free_port
+    py = sys.executable
+    pv, pc = free_port(), free_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    plant = subprocess.Popen([py, "-m", "plant", "--scenario", STARTUP_SCENARIO, "--connect", f"udpin:127.0.0.1:{pv}",
+                              "--duration", "600"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    def pilot():
+        return subprocess.Popen([py, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}", "--scenario",
+                                 STARTUP_SCENARIO, "--duration", "500", "--telemetry-timeout", "60", "--quiet"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    fly = pilot()
+    got: list[float] = []
+    failed = 0            # launches that did not command although fly was flying (launches without fly are redone)
+    try:
+        time.sleep(1.0)
+        launches = 0
+        while len(got) < runs and launches < 2 * runs:
+            launches += 1
+            if fly.poll() is not None:
+                # fly gives up re-entering OFFBOARD when nobody answers its DO_SET_MODE (4 tries 0.5 s apart)
+                # while the companion is down: a new commander, as after any real outage.
+                fly = pilot()
+                time.sleep(1.0)
+            _log(f"\r  startup: launch {launches}, {len(got)}/{runs} commanded", end="")
+            comp = subprocess.Popen([py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{pv}",
+                                     "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", "none", "--scenario",
+                                     STARTUP_SCENARIO], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                    env=env)
+            t_end = time.monotonic() + 15.0
+            commanded = False
+            for line in comp.stdout:
+                if "commanding: first safe command" in line:
+                    got.append(float(line.split("command ")[1].split(" s")[0]))
+                    commanded = True
+                    break
+                if time.monotonic() > t_end:
+                    break
+            if not commanded and fly.poll() is None:   # the commander was there and nothing commanded
+                failed += 1
+            comp.kill()
+            comp.wait()
+            time.sleep(0.5)
+    finally:
+        for p in (fly, plant):
+            p.kill()
+            p.wait()
+    _log("")
+    return {"scenario": STARTUP_SCENARIO, "runs": runs, "commanded": len(got), "failed": failed,
+            "launches": launches,
+            "median_s": statistics.median(got) if got else math.nan, "min_s": min(got, default=math.nan),
+            "max_s": max(got, default=math.nan), "all_s": got}
+
+
 def machine_info() -> dict:
     cpu = platform.processor() or platform.machine()
     try:
@@ -693,6 +758,13 @@ def run(args) -> dict:
         if "speedup_1_to_2" in res:
             print(f"   speed-up 1 -> 2 workers: x{res['speedup_1_to_2']:.2f}; 1,000 flights of 10 s on 2 workers: "
                   f"{res['projected_1000_flights_min']:.1f} min projected (goal <= 10)")
+    if "startup" in parts:
+        res = bench_startup(args.startup_runs)
+        out["startup"] = res
+        print(f"\n7. start-up: launch -> first safe command beside a flying plant ({res['scenario']}; "
+              f"{res['commanded']} launches commanded, {res['failed']} did not with fly flying, "
+              f"{res['launches']} in all)")
+        print(f"   median {res['median_s']:.2f} s, min {res['min_s']:.2f} s, max {res['max_s']:.2f} s")
     out["load_after"] = os.getloadavg()
     print(f"\nload average before {' '.join(f'{x:.2f}' for x in out['load_before'])}, "
           f"after {' '.join(f'{x:.2f}' for x in out['load_after'])}")

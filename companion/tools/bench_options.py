@@ -3,7 +3,7 @@ not import the whole product (the law, filterpy, scipy: seconds on a loaded mach
 restarted companion could command)."""
 from __future__ import annotations
 
-PARTS = ("stages", "latency", "sweep", "physics", "lockstep", "osqp", "campaign")
+PARTS = ("stages", "latency", "sweep", "physics", "lockstep", "osqp", "campaign", "startup")
 
 
 def add_parser(sub) -> None:
@@ -16,5 +16,6 @@ def add_parser(sub) -> None:
     b.add_argument("--lockstep-seconds", type=float, default=10.0, help="simulated s of the lockstep flight")
     b.add_argument("--campaign-flights", type=int, default=40, help="sim flights per campaign run (default 40)")
     b.add_argument("--campaign-duration", type=float, default=10.0, help="s per campaign flight (default 10)")
+    b.add_argument("--startup-runs", type=int, default=8, help="companion launches for part 7 (default 8)")
     b.add_argument("--parts", help=f"comma-separated subset of {','.join(PARTS)} (default all)")
     b.add_argument("--json", metavar="FILE", help="also write every figure as JSON")
