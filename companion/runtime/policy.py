@@ -221,6 +221,8 @@ def table() -> str:
     rows.append(("COMMAND_* " + ", ".join(n[8:] for n in _INFO_COMMANDS), FORWARD, FORWARD, "they only read"))
     rows.append(("COMMAND_* COMPONENT_ARM_DISARM", "arm; disarm on the ground", FORWARD,
                  "refused: forced arm/disarm, disarm in flight (or not known to be landed)"))
+    rows.append(("COMMAND_* DO_SET_MODE, disarm, before the vehicle's first HEARTBEAT", "TEMPORARILY_REJECTED",
+                 FORWARD, "its modes and armed state are not known yet (a restart): the client retries"))
     rows.append(("COMMAND_* NAV_TAKEOFF", FORWARD, FORWARD, "ArduCopter needs it before GUIDED attitude targets act"))
     rows.append(("COMMAND_* NAV_LAND, NAV_RETURN_TO_LAUNCH", FORWARD, FORWARD,
                  "they end a flight under the vehicle's own guidance, outside the barriers: a land descends through "
