@@ -214,3 +214,18 @@ def test_a_later_command_supersedes_one_still_in_flight():
     est.command_sent(hover, (-1.0, 0.0, 0.0), 0.002)   # sent later, acts earlier: the first never acts
     kw = PROFILE.rate_gain[0]
     assert est.state_at(0.004).omega[0] == pytest.approx(-(1.0 - (1.0 - kw / 1000.0) ** 2), abs=1e-12)
+
+
+def test_the_flight_path_imports_filterpys_kalman_filter_alone():
+    """A restarted companion must command within a second (issue 11): its imports must not pull in the rest of
+    filterpy (``import filterpy`` imports every subpackage and, through filterpy.stats, scipy.stats: 0.6 s).
+    The class is filterpy's own, and a later full ``import filterpy`` still works and reuses it."""
+    import subprocess
+    import sys
+    code = ("import sys, companion.runtime.process as p, companion.law.estimator as e; "
+            "bad = [m for m in ('scipy.stats', 'scipy.ndimage', 'filterpy', 'filterpy.stats') if m in sys.modules]; "
+            "import filterpy, filterpy.kalman; "
+            "print(bad, e.KalmanFilter is filterpy.kalman.KalmanFilter, e.KalmanFilter.__module__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["[]", "True", "filterpy.kalman.kalman_filter"], out.stdout

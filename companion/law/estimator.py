@@ -85,14 +85,62 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from scipy.linalg.lapack import dposv   # scipy: filterpy's own dependency
-
 
 from mavlink_msgs.attitude import euler_to_rotmat, wrap_pi
 from mavlink_msgs.profile import Profile
 
 from .bridge import RATE_LOOP_HZ
+
+
+def _kalman_filter_class():
+    """filterpy's ``KalmanFilter``, imported without the rest of filterpy.
+
+    ``import filterpy`` runs the package's ``__init__``, which imports every subpackage (every filter, and through
+    ``filterpy.stats`` all of scipy.stats and scipy.ndimage): 0.6 s of the companion's 0.8 s of imports, when a
+    restarted companion must be commanding within a second (issue 11).  Here the one module we use,
+    ``filterpy/kalman/kalman_filter.py``, is loaded under its own name with the two packages above it present
+    but not run, and the one name it takes from ``filterpy.stats`` (``logpdf``, for a likelihood we never ask
+    for) is a stand-in that imports the real one if it is ever called.  The stand-ins are removed at once: a
+    later ``import filterpy`` (the tests do) runs the real packages, which find this module and reuse it."""
+    import importlib.util
+    import sys
+    import types
+    name = "filterpy.kalman.kalman_filter"
+    if name in sys.modules:
+        return sys.modules[name].KalmanFilter
+    root = importlib.util.find_spec("filterpy").submodule_search_locations[0]
+    stand_ins = {}
+    for pkg, path in (("filterpy", root), ("filterpy.kalman", root + "/kalman")):
+        if pkg not in sys.modules:
+            m = types.ModuleType(pkg)
+            m.__path__ = [path]
+            stand_ins[pkg] = m
+    if "filterpy.stats" not in sys.modules:
+        stats = types.ModuleType("filterpy.stats")
+
+        def logpdf(*args, **kwargs):
+            from filterpy.stats.stats import logpdf as real
+            return real(*args, **kwargs)
+        stats.logpdf = logpdf
+        stand_ins["filterpy.stats"] = stats
+    sys.modules.update(stand_ins)
+    try:
+        spec = importlib.util.spec_from_file_location(name, root + "/kalman/kalman_filter.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(name, None)
+        raise
+    finally:
+        for pkg, m in stand_ins.items():
+            if sys.modules.get(pkg) is m:
+                del sys.modules[pkg]
+    return module.KalmanFilter
+
+
+KalmanFilter = _kalman_filter_class()
 from .state import VehicleState
 
 N = 18
