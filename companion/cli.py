@@ -93,8 +93,11 @@ def cmd_run(args) -> int:
     cfg.set_guid_options = args.set_guid_options
     key = _trust_options(args, cfg)
     profile = load_profile(profile_name)
-    core = process.make_core(profile, cfg, barrier_cfgs, noise_scale=args.noise_scale)
     given = " and ".join(f"{flag} {v}" for flag, v in (("--config", args.config), ("--scenario", args.scenario)) if v)
+    try:
+        core = process.make_core(profile, cfg, barrier_cfgs, noise_scale=args.noise_scale)
+    except ValueError as e:       # what only the vehicle's profile decides (the poles its rate loop can follow)
+        raise ValueError(f"{given or 'run'} with profile {profile.name!r}: {e}") from None
     if not core.barriers.active() and not args.no_barriers:
         raise ValueError(f"run: no barriers enabled ({given or 'none given'}): give --scenario or --config with enabled "
                          f"[[barrier]] tables, or --no-barriers to run guarding only the actuator limits")

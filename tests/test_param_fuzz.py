@@ -50,7 +50,7 @@ def within_bounds(core: CompanionCore) -> list[str]:
         c = b.cfg
         if c.kind != "tilt" and not (2 <= c.r <= 12 and c.r % 2 == 0):
             bad.append(f"{c.kind}.r = {c.r}")
-        if not all(0.0 < p <= 100.0 for p in b.poles):
+        if not all(0.0 < p <= min(100.0, 2.0 * min(PROFILE.rate_gain[:2])) for p in b.poles):   # twice the rate loop
             bad.append(f"{c.kind}.poles = {b.poles}")
         if not all(0.0 < l < 1e4 for l in c.limit):
             bad.append(f"{c.kind}.limit = {c.limit}")

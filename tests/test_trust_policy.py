@@ -375,3 +375,20 @@ def test_before_the_vehicle_is_known_commands_are_rejected_for_now_and_its_heart
                 and o.msg.get_type() == "COMMAND_LONG" and o.msg.command == M.MAV_CMD_REQUEST_MESSAGE]
     assert forwarded(send(core, cmd(176, 1.0, 6.0)))
 
+
+
+def test_poles_are_bounded_by_what_the_vehicles_rate_loop_can_follow():
+    """Twice the roll/pitch rate-loop gain (and 100 1/s at most): ArduCopter's 11.5 1/s allows 23, the paper's
+    20 1/s allows 40 -- at PARAM_SET and when a barrier set is built."""
+    from companion.law.config import BarrierConfig
+    apm = load_profile("arducopter-sitl")
+    core = CompanionCore(apm, BarrierSet(apm, SCN.barriers), CoreConfig(param_writes="unsigned"))
+    send(core, qs_set("QS_TL_POLE1", 30.0), role="gcs")
+    assert core.get_param("QS_TL_POLE1") != 30.0 and any("twice" in n for n in core.notes), core.notes
+    send(core, qs_set("QS_TL_POLE1", 20.0), role="gcs")
+    assert core.get_param("QS_TL_POLE1") == 20.0
+    paper = CompanionCore(PROFILE, BarrierSet(PROFILE, SCN.barriers), CoreConfig(param_writes="unsigned"))
+    send(paper, qs_set("QS_TL_POLE1", 30.0), role="gcs")
+    assert paper.get_param("QS_TL_POLE1") == 30.0
+    with pytest.raises(ValueError, match="rate-loop gain"):
+        BarrierSet(apm, (BarrierConfig("tilt", (0.0,), (0.5,), 4, (30.0, 30.0)),))

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from mavlink_msgs.profile import RELATIVE_DEGREE, Profile
+from mavlink_msgs.profile import POLE_MAX, RELATIVE_DEGREE, Profile
 from mavlink_msgs.scenario import BARRIER_STATES, BarrierConfig, barrier_bounds_error
 
 KIND_CODES = {"altitude_position": "AP", "altitude_velocity": "AV", "altitude_combined": "AZ",
@@ -79,7 +79,7 @@ class BarrierSet:
                 raise ValueError(f"barrier {cfg.kind!r} configured twice")
             seen.add(cfg.kind)
             full = replace(cfg, poles=cfg.poles or getattr(profile.poles, cfg.kind))
-            _validate(full)
+            _validate(full, profile)
             self._cfg[cfg.kind] = full
         self.version = 0          # bumped on every change (for reporting)
         self.auto_velocity = True  # QS_LV_AUTO: enforce the velocity limit position barriers need
@@ -249,7 +249,7 @@ class BarrierSet:
             vals[idx] = float(value)
             new = replace(c, **{attr: tuple(vals)})
         try:
-            _validate(new)
+            _validate(new, self.profile)
         except ValueError as e:
             return f"{name}: {e}"
         self._cfg[kind] = new
@@ -276,10 +276,26 @@ def _split(name: str) -> tuple[str, str, int]:
     raise KeyError(name)
 
 
-def _validate(c: BarrierConfig) -> None:
+POLE_RATE_RATIO = 2.0
+
+
+def pole_max(profile: Profile | None) -> float:
+    """The fastest ECBF pole a vehicle can follow: POLE_MAX, and no more than POLE_RATE_RATIO times its roll/pitch
+    rate-loop gain (a cascade's outer loop slower than twice the inner loop it commands; the profiles' own poles
+    are at most 0.9 of it, and the campaign envelope's ×1.5 of them stays below 0.8 of twice it)."""
+    if profile is None:
+        return POLE_MAX
+    return min(POLE_MAX, POLE_RATE_RATIO * min(profile.rate_gain[:2]))
+
+
+def _validate(c: BarrierConfig, profile: Profile | None = None) -> None:
     why = barrier_bounds_error(c.kind, c.center, c.limit, c.r, c.poles)
     if why:
         raise ValueError(f"{c.kind}.{why}")
+    top = pole_max(profile)
+    if c.poles is not None and any(p > top for p in c.poles):
+        raise ValueError(f"{c.kind}.poles: {list(c.poles)} beyond {top:g} 1/s, twice the {profile.name!r} profile's "
+                         f"rate-loop gain: the autopilot could not follow them")
     if not all(v > 0 and math.isfinite(v) for v in c.limit):
         raise ValueError(f"limits must be finite and > 0, got {c.limit}")
     if not all(math.isfinite(v) for v in c.center):
