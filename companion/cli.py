@@ -110,7 +110,8 @@ def cmd_run(args) -> int:
     proc = process.CompanionProcess(core, args.vehicle, args.commander, gcs,
                                     log=(lambda *a, **k: None) if args.quiet else print, tlog=args.tlog,
                                     records=args.records, signing_key=key,
-                                    require_signed_commander=args.require_signed_commander)
+                                    require_signed_commander=args.require_signed_commander,
+                                    require_signed_vehicle=args.require_signed_vehicle)
     # SIGTERM and SIGINT stop the loop cleanly: counters said, tlog flushed.
     stopped_by = stop_on_signals(proc)
     proc.run()
@@ -125,8 +126,8 @@ def _trust_options(args, cfg) -> bytes | None:
             raise ValueError(f"--vehicle-system: a MAVLink system id is 1..255, got {args.vehicle_system}")
         cfg.vehicle_system = args.vehicle_system
     if args.signing_key is None:
-        if args.require_signed_commander:
-            raise ValueError("--require-signed-commander needs --signing-key FILE")
+        if args.require_signed_commander or args.require_signed_vehicle:
+            raise ValueError("--require-signed-commander and --require-signed-vehicle need --signing-key FILE")
         cfg.param_writes = "unsigned" if args.allow_unsigned_params else "none"
         return None
     if args.allow_unsigned_params:
@@ -398,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "digits; we sign what we send, and only signed GCS messages may write QS_* parameters")
     r.add_argument("--allow-unsigned-params", action="store_true",
                    help="without a key: let the GCS links write QS_* parameters unsigned (default: read-only)")
+    r.add_argument("--require-signed-vehicle", action="store_true",
+                   help="with --signing-key: drop every unsigned message on the vehicle link (an autopilot set up "
+                        "with the same key signs all it sends: nobody else can then pose as it)")
     r.add_argument("--require-signed-commander", action="store_true",
                    help="with --signing-key: drop every unsigned message from the commander")
     r.add_argument("--vehicle-system", type=int, metavar="N",

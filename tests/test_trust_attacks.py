@@ -27,8 +27,10 @@ MISSION_ACK DENIED, PARAM_VALUE of the unchanged value) and counted (the compani
 """
 import math
 import os
+import re
 import signal
 import socket
+import sys
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -586,3 +588,55 @@ def test_command_int_reposition_refused_from_the_commander_forwarded_from_the_gc
     assert rig.pump(3.0, until=lambda: any(d == data for _, d, _ in rig.veh.rx)), [s for _, s in rig.gcs.texts(t)]
     _, refusals = final_report(rig)
     assert refusals == {"MAV_CMD_DO_REPOSITION": 1}, refusals
+
+
+def test_a_signed_vehicle_cannot_be_impersonated_on_a_udpin_link(tmp_path):
+    """A udpin vehicle link binds the first autopilot HEARTBEAT: a spoofer that speaks first would win.  With an
+    autopilot set up with the key, ``--require-signed-vehicle`` drops every unsigned frame on that link: the
+    spoofer's HEARTBEATs (system 1, custom mode 12345) never bind it nor reach the GCS; the signed vehicle's do."""
+    from procs import Proc
+    key_file = tmp_path / "k"
+    key_file.write_text(PASSPHRASE + "\n")
+    key_file.chmod(0o600)
+    vport, cport = free_udp_port(), free_udp_port()
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(0.05)
+    comp = Proc(tmp_path, "companion", [sys.executable, "-m", "companion", "run", "--vehicle",
+                                        f"udpin:127.0.0.1:{vport}", "--commander", f"udpout:127.0.0.1:{cport}",
+                                        "--gcs", f"udpout:127.0.0.1:{gcs.getsockname()[1]}", "--no-barriers",
+                                        "--signing-key", str(key_file), "--require-signed-vehicle"], unbuffered=True)
+    spoof, vehicle = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    try:
+        comp.wait_for(r"vehicle system:", 15)
+        fake = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+        real = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+        real.signing.secret_key = passphrase_to_key(PASSPHRASE)
+        real.signing.sign_outgoing = True
+        real.signing.link_id = 0
+        real.signing.timestamp = now_ticks()
+        parser = apm.MAVLink(None)
+        parser.robust_parsing = True
+        seen, t_end = [], time.monotonic() + 6.0
+        k = 0
+        while time.monotonic() < t_end:
+            k += 1
+            spoof.sendto(apm.MAVLink_heartbeat_message(2, 12, 129, 12345, 4, 3).pack(fake), ("127.0.0.1", vport))
+            if k > 10:                     # the spoofer spoke first, ten times
+                vehicle.sendto(apm.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(real),
+                               ("127.0.0.1", vport))
+            try:
+                data = gcs.recv(65535)
+            except socket.timeout:
+                continue
+            seen += [m for m in (parser.parse_buffer(data) or []) if m.get_type() in ("HEARTBEAT", "STATUSTEXT")]
+            if any(m.get_type() == "HEARTBEAT" and m.custom_mode == 6 << 16 for m in seen) and k > 40:
+                break
+        hbs = [m for m in seen if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+        assert hbs and all(m.custom_mode == 6 << 16 for m in hbs), [m.custom_mode for m in hbs]
+        assert any(m.get_type() == "STATUSTEXT" and "bound to vehicle system 1" in m.text for m in seen)
+    finally:
+        comp.stop()              # SIGTERM: it says its counters on the way out
+        for s in (gcs, spoof, vehicle):
+            s.close()
+    assert re.search(r"unsigned [1-9]\d*", comp.stderr()), comp.stderr()[-1500:]

@@ -82,7 +82,7 @@ def load_config(path: str | None) -> tuple[CoreConfig, tuple]:
 class CompanionProcess:
     def __init__(self, core: CompanionCore, vehicle: str, commander: str, gcs: list[str], *, log=print,
                  tlog: str | None = None, records: str | None = None, signing_key: bytes | None = None,
-                 require_signed_commander: bool = False):
+                 require_signed_commander: bool = False, require_signed_vehicle: bool = False):
         self.core = core
         core.defer = True           # one decision per wake-up, after every link is drained (core.decide)
         # Every frame the companion receives or sends, both directions, as MAVProxy's .tlog does.
@@ -91,7 +91,8 @@ class CompanionProcess:
         sid = core.system_id
         # With a key every link checks the signatures it receives (bad or replayed frames are dropped and
         # counted) and everything we send is signed: one encoder, one sequence and one signing timestamp.
-        self.vehicle = Link(vehicle, sid, COMP_ONBOARD_COMPUTER, signing_key=signing_key, link_id=0)
+        self.vehicle = Link(vehicle, sid, COMP_ONBOARD_COMPUTER, signing_key=signing_key, link_id=0,
+                            require_signed=require_signed_vehicle)
         self.ground = [Link(c, sid, COMP_ONBOARD_COMPUTER, signing_key=signing_key, link_id=i + 1,
                             require_signed=require_signed_commander and i == 0)
                        for i, c in enumerate([commander, *gcs])]
