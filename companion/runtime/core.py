@@ -47,16 +47,13 @@ from ..law.safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certi
 from ..law.state import Model, VehicleState
 from ..law.thrust import thrust_command, thrust_force
 from .clock import VehicleClock
-from .policy import BYPASS_SETPOINTS, COMMANDER, GCS, REFUSE, Verdict, VehicleView, command_verdict, message_verdict
-from .policy import mode_verdict
+from .policy import (BYPASS_SETPOINTS, COMMANDER, GCS, REFUSE, Verdict, VehicleView, command_verdict, message_verdict,
+                     mode_verdict)
 
 VEHICLE, GROUND = "vehicle", "ground"
 PARAM_MSGS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
 MISSION_UPLOADS = ("MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_CLEAR_ALL",
                    "MISSION_WRITE_PARTIAL_LIST")
-# Who may write the barrier parameters (QS_*): nobody ("none", the default without a key), the GCS links
-# unsigned ("unsigned": --allow-unsigned-params), or only messages signed with the key ("signed").
-PARAM_WRITES = ("none", "unsigned", "signed")
 # Parameter bounds beyond the barriers' own (mavlink_msgs/scenario.barrier_bounds_error): telemetry blind for
 # longer than TLM_TMO_MAX leaves an estimate too old to certify anything on; a commander silent for longer than
 # CMD_TMO_MAX is no longer steering.
@@ -150,6 +147,9 @@ class CoreCounters:
     foreign_system: int = 0      # vehicle-link messages from a system other than the bound vehicle
     refused: dict = field(default_factory=dict)   # policy refusals by what was refused ("MAV_CMD_DO_REPOSITION")
 
+    def refuse(self, key: str) -> None:
+        self.refused[key] = self.refused.get(key, 0) + 1
+
     def refusals(self) -> int:
         return sum(self.refused.values())
 
@@ -164,7 +164,9 @@ class CoreConfig:
     est_k: float = EST_K_DEFAULT     # barriers enforced k·σ of the estimate inside their limits (QS_EST_K)
     set_guid_options: bool = False   # ArduPilot: set GUID_OPTIONS bit 3 ourselves instead of only checking it
     vehicle_system: int | None = None  # the vehicle's system id (None: the first autopilot HEARTBEAT's)
-    param_writes: str = "none"       # PARAM_WRITES: who may write QS_*
+    # Who may write the barrier parameters (QS_*): nobody ("none", the default without a key), the GCS links
+    # unsigned ("unsigned": --allow-unsigned-params), or only GCS messages signed with the key ("signed").
+    param_writes: str = "none"
 
 
 class CompanionCore:
@@ -675,7 +677,7 @@ class CompanionCore:
         """Not forwarded: answered as its protocol answers a refusal, said (once a second per kind), counted."""
         mtype = msg.get_type()
         key = v.key or mtype
-        self.counters.refused[key] = self.counters.refused.get(key, 0) + 1
+        self.counters.refuse(key)
         if mtype in BYPASS_SETPOINTS:
             self.counters.refused_bypass += 1
         who = f"{role} {msg.get_srcSystem()}/{msg.get_srcComponent()}"
@@ -808,7 +810,7 @@ class CompanionCore:
         if why is not None:
             self.counters.params_refused += 1
             key = f"PARAM_SET {name}"
-            self.counters.refused[key] = self.counters.refused.get(key, 0) + 1
+            self.counters.refuse(key)
             who = f"{role} {msg.get_srcSystem()}/{msg.get_srcComponent()}"
             return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused {key} from the {who}: {why}",
                              key="refused param", now=now, component=comp) + [self._param_out(name, comp)]
