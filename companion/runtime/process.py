@@ -30,7 +30,7 @@ import tomllib
 from pathlib import Path
 
 from mavlink_msgs.attitude import rotmat_to_euler
-from mavlink_msgs.dialect import COMP_ONBOARD_COMPUTER, mavlink
+from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
 from mavlink_msgs.link import Link, wait_any
 from mavlink_msgs.profile import ProfileError, _num, check_keys
 from mavlink_msgs.tlog import TlogWriter
@@ -139,7 +139,8 @@ class CompanionProcess:
                 tlog.write(r.raw)
             self.dispatch(self._guarded(self.core.from_vehicle, r, now))
             if self.vehicle.locked is None and self.core.bound and r.msg.get_type() == "HEARTBEAT" \
-                    and r.msg.get_srcSystem() == self.core.system_id and r.addr is not None:
+                    and r.msg.get_srcSystem() == self.core.system_id \
+                    and r.msg.get_srcComponent() == COMP_AUTOPILOT and r.addr is not None:
                 self.vehicle.lock(r.addr)       # a udpin vehicle link: from now on only the vehicle's address
         for g, role in zip(self.ground, self.roles):
             for r in g.recv(GROUND_BATCH):
