@@ -133,6 +133,19 @@ def tilt(row: dict) -> float:
     return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (row["qx"] ** 2 + row["qy"] ** 2))))
 
 
+def project_judge(truth_csv, scenario_path) -> dict:
+    """The project's judge (design.md §9: Euclidean distance outside each set after entry, companion/tools/metrics)
+    on the plant's truth log: every barrier of the scenario within TOL.  Returns {kind: excess}."""
+    from companion.tools.metrics import barrier_figures
+    from companion.tools.metrics import read_truth as read_columns
+    from mavlink_msgs.profile import load_profile
+    from mavlink_msgs.scenario import load_scenario
+    scn = load_scenario(str(scenario_path))
+    figs = {f.kind: f.excess for f in barrier_figures(scn, load_profile(scn.profile), read_columns(truth_csv))}
+    assert figs and all(e <= TOL for e in figs.values()), figs
+    return figs
+
+
 def judge_truth(truth: list[dict], name: str) -> dict:
     """Over the whole flight: x, y inside the set (+5 mm), airborne (NED z < -1), no flip (tilt barrier);
     and the commander really pushed the vehicle to the limit.  Returns the figures."""
@@ -374,6 +387,7 @@ def test_commander_and_gcs_attacks_in_one_flight(procs, rigs, scenario, tmp_path
                                   "refusals": sum(refusals.values())}
     print(FIGURES["flight 1 counts"])
     judge_truth(read_truth(tmp_path / "truth.csv"), "flight 1 (commander attacks)")
+    print("flight 1, the project's judge:", project_judge(tmp_path / "truth.csv", scenario))
 
 
 # -- flight 2: a spoofed vehicle on a udpin vehicle link, strangers, the commander's QS_* writes -----------
@@ -475,6 +489,7 @@ def test_spoofed_vehicle_strangers_and_commander_writes(procs, rigs, scenario, t
                                   "foreign address": dropped(line, "foreign address"), "refusals": refusals}
     print(FIGURES["flight 2 counts"])
     judge_truth(read_truth(tmp_path / "truth.csv"), "flight 2 (spoofed vehicle, strangers)")
+    print("flight 2, the project's judge:", project_judge(tmp_path / "truth.csv", scenario))
 
 
 # -- flight 3: signed writes ------------------------------------------------------------------------------
