@@ -9,6 +9,7 @@ Bad profiles, scenarios or options are a clear message on stderr and exit status
 """
 from __future__ import annotations
 
+import shlex
 import sys
 
 try:    # Ctrl-C while Python imports us (before main() runs): one line, exit 130, as main() does
@@ -253,9 +254,24 @@ def cmd_identify(args) -> int:
 def cmd_demo(args) -> int:
     from .tools import demo   # the composition: runs plant, companion and pilot as processes
 
+    faults = None
+    if args.faults is not None:
+        faults = shlex.split(args.faults)
+        if not args.realtime:
+            print("safety-companion demo: --faults needs --realtime (a lockstep plant waits for every tick)",
+                  file=sys.stderr)
+            return 2
+        fp_args = build_parser().parse_args(["faultproxy", "--a", "udpout:127.0.0.1:9", "--b", "udpin:127.0.0.1:0",
+                                             *faults])
+        from .tools import faultproxy
+        try:
+            faultproxy.faults_from_args(fp_args)
+        except ValueError as e:
+            print(f"safety-companion demo: --faults: {e}", file=sys.stderr)
+            return 2
     try:
         demo.demo(_scenarios(args.scenario or ["all"]), Path(args.out), noise=not args.no_noise,
-                  realtime=args.realtime, quiet=args.quiet, rate_hz=args.rate_hz, seed=args.seed)
+                  realtime=args.realtime, quiet=args.quiet, rate_hz=args.rate_hz, seed=args.seed, faults=faults)
     except demo.DemoError as e:
         print(f"\nsafety-companion demo: {e}", file=sys.stderr)
         return 1
@@ -415,6 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
     d.add_argument("--rate-hz", type=_rate, metavar="HZ", help="the plant's telemetry rate (default 250)")
     d.add_argument("--seed", type=int, help="the plant's noise seed (default: the scenario's)")
+    d.add_argument("--faults", metavar="OPTIONS",
+                   help="with --realtime: put `faultproxy` between plant and companion with these options, "
+                   "e.g. \"--loss 0.1 --delay 5 --jitter 20 --seed 1\"")
     d.add_argument("--quiet", action="store_true", help="no progress")
     d.set_defaults(func=cmd_demo)
 

@@ -105,13 +105,15 @@ class Children:
 
 def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool = False,
                    progress=None, companion: bool = True, duration: float | None = None,
-                   timeout: float | None = None, rate_hz: float | None = None, seed: int | None = None) -> Path:
+                   timeout: float | None = None, rate_hz: float | None = None, seed: int | None = None,
+                   faults: list[str] | None = None) -> Path:
     """Fly one experiment through plant + companion + pilot; the run directory.
 
     ``companion=False`` flies the pilot straight at the plant (the same flight, unguarded);
     ``timeout``: wall seconds before the flight is stopped as making no progress (default: from
     its duration); ``rate_hz``: the plant's telemetry rate (default 250); ``seed``: its noise seed
-    (default the scenario's)."""
+    (default the scenario's); ``faults``: ``safety-companion faultproxy`` options (e.g. ``["--loss", "0.1"]``):
+    the fault proxy then sits between the plant and the companion, both ways."""
     scn = load_scenario(name)
     check_events(scn, load_profile(scn.profile))
     run = out / scn.name
@@ -131,7 +133,11 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     key.chmod(0o600)
     plant = [py, "-m", "plant", "--scenario", scen, "--connect", f"udpin:127.0.0.1:{pv}",
              "--truth-log", str(run / "truth.csv"), "--duration", f"{scn.duration + 30:g}"]
-    comp = [py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{pv}",
+    # With faults the companion talks to the proxy, which talks to the plant (its side a).
+    pf = free_port() if faults else pv
+    proxy = [py, "-m", "companion", "faultproxy", "--a", f"udpout:127.0.0.1:{pv}", "--b", f"udpin:127.0.0.1:{pf}",
+             *(faults or [])]
+    comp = [py, "-m", "companion", "run", "--vehicle", f"udpout:127.0.0.1:{pf}",
             "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", f"udpout:127.0.0.1:{pg}", "--signing-key", str(key),
             "--scenario", scen,
             "--tlog", str(run / "flight.tlog"), "--records", str(run / "records.csv"), "--quiet"]
@@ -156,6 +162,8 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     kids = Children(run)
     try:
         kids.start("plant", plant)
+        if companion and faults:
+            kids.start("faultproxy", proxy)
         if companion:
             kids.start("companion", comp)
         time.sleep(0.3)          # both sockets bound before the pilot's first packet
@@ -184,7 +192,8 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     (run / "run.json").write_text(json.dumps({
         "scenario": scn.name, "reference_t0": float(m.group(1)) if m else 0.0, "lockstep": not realtime,
         "noise": noise, "companion": companion, "pilot": summary.strip(), "pilot_status": pilot.returncode,
-        "commands": {"plant": plant, "companion": comp if companion else None, "fly": fly},
+        "commands": {"plant": plant, "companion": comp if companion else None, "fly": fly,
+                     "faultproxy": proxy if companion and faults else None},
     }, indent=2) + "\n")
     return run
 
@@ -195,7 +204,7 @@ def _builtin_text(name: str) -> str:
 
 
 def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = False, quiet: bool = False,
-         rate_hz: float | None = None, seed: int | None = None) -> list[dict]:
+         rate_hz: float | None = None, seed: int | None = None, faults: list[str] | None = None) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
 
@@ -205,12 +214,13 @@ def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = Fa
         if not quiet:
             scn = load_scenario(name)
             print(f"[{i + 1}/{len(names)}] {scn.name}: plant + companion + pilot over UDP "
-                  f"({'real time' if realtime else 'lockstep'}, {'noisy' if noise else 'noise-free'})",
+                  f"({'real time' if realtime else 'lockstep'}, {'noisy' if noise else 'noise-free'}"
+                  + (f", faults {' '.join(faults)}" if faults else "") + ")",
                   file=sys.stderr, flush=True)
             # A bar on a terminal; whole lines (not carriage-return frames) in a log.
             bar = Progress(scn.duration, f"  {scn.name}", "s simulated", every=0.25)
         try:
-            run = fly_experiment(name, out, noise=noise, realtime=realtime, rate_hz=rate_hz, seed=seed,
+            run = fly_experiment(name, out, noise=noise, realtime=realtime, rate_hz=rate_hz, seed=seed, faults=faults,
                                  progress=(lambda _n, t, _total: bar.update(t)) if bar else None)
         finally:
             if bar:
