@@ -10,7 +10,7 @@ import math
 import pytest
 
 from companion.tools import sim
-from companion.law.estimator import REINIT_GAP, StateEstimator
+from companion.law.estimator import OOSM_HORIZON, REINIT_GAP, StateEstimator
 from mavlink_msgs.attitude import rotmat_to_euler, wrap_pi
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario
@@ -80,15 +80,75 @@ def hover(est: StateEstimator, n: int, t0: float = 0.0, yaw: float = 0.0, yaw_ra
 
 
 def test_out_of_order_and_duplicates_are_counted_and_ignored():
+    """Beyond the re-filtering horizon a late sample is dropped; a duplicate always is."""
     est = StateEstimator(PROFILE, 1.0)
     t = hover(est, 50)
     before = est.state()
-    assert not est.update_position(t - 0.1, (9.0, 9.0, 9.0), (9.0, 9.0, 9.0))
-    assert not est.update_attitude(t - 0.1, (1.0, 1.0, 1.0), (9.0, 9.0, 9.0))
+    assert not est.update_position(t - 2 * OOSM_HORIZON, (9.0, 9.0, 9.0), (9.0, 9.0, 9.0))
+    assert not est.update_attitude(t - 2 * OOSM_HORIZON, (1.0, 1.0, 1.0), (9.0, 9.0, 9.0))
     assert not est.update_position(t, (9.0, 9.0, 9.0), (9.0, 9.0, 9.0))      # duplicate timestamp
     assert est.counters.out_of_order == 3
     after = est.state()
     assert after.t == before.t and after.pos == before.pos and after.vel == before.vel
+
+
+def _noisy_ticks(n: int, seed: int = 3):
+    """n ticks of a vehicle rolling and climbing under changing commands, telemetry with noise: per tick the
+    two samples and the command sent after it (acting 1 ms later, as in real time)."""
+    import random
+    rnd = random.Random(seed)
+    mg = PROFILE.frame.mass * PROFILE.frame.gravity
+    out = []
+    for i in range(n):
+        t = 1.0 + i * DT
+        p = 0.3 * math.sin(3.0 * t)
+        pos = (0.2 * t + rnd.gauss(0, 0.02), -0.1 * t + rnd.gauss(0, 0.02), -3.0 - 0.05 * t + rnd.gauss(0, 0.02))
+        vel = (0.2 + rnd.gauss(0, 0.05), -0.1 + rnd.gauss(0, 0.05), -0.05 + rnd.gauss(0, 0.05))
+        att = ((0.1 * math.sin(3.0 * t) + rnd.gauss(0, 0.005), rnd.gauss(0, 0.005), 0.2 + rnd.gauss(0, 0.005)),
+               (p + rnd.gauss(0, 0.02), rnd.gauss(0, 0.02), rnd.gauss(0, 0.02)))
+        out.append((t, ("pos", (pos, vel)), ("att", att), (mg * (1.0 + 0.05 * math.sin(t)), (p, 0.05, 0.0), t + 0.001)))
+    return out
+
+
+def _feed(est: StateEstimator, samples) -> None:
+    for _t, kind, (a, b) in samples:
+        (est.update_position if kind == "pos" else est.update_attitude)(_t, a, b)
+
+
+def test_a_late_sample_is_fused_as_if_it_had_come_in_order():
+    """Out-of-sequence fusion (OOSM_HORIZON): samples arriving up to ~20 ms late and out of order — a jittered
+    link — leave the filter exactly where the same samples in order leave it (state and covariance), with the
+    same commands sent at the same moments of arrival."""
+    ticks = _noisy_ticks(120)
+    ref = StateEstimator(PROFILE, 1.0, act_sigma=5e-4)
+    late = StateEstimator(PROFILE, 1.0, act_sigma=5e-4)
+    held = []                            # (release tick, sample) for the late link
+    for i, (t, pos, att, (F, rates, t_act)) in enumerate(ticks):
+        _feed(ref, [(t, *pos), (t, *att)])
+        ref.command_sent(F, rates, t_act)
+        due = [(t, *pos), (t, *att)]
+        if i % 3 == 1:                   # every third tick's position, 5 ticks (20 ms) late
+            held.append((i + 5, due.pop(0)))
+        if i % 7 == 2:                   # and some attitude samples 2 ticks late
+            held.append((i + 2, due.pop()))
+        _feed(late, due + [s for k, s in held if k == i])
+        held = [(k, s) for k, s in held if k != i]
+        late.command_sent(F, rates, t_act)
+    _feed(late, [s for _k, s in held])
+    _feed(ref, [])
+    a, b = ref.state(), late.state()
+    assert late.counters.late_fused > 40 and late.counters.out_of_order == 0
+    assert a.t == b.t
+    for u, v in ((a.pos, b.pos), (a.vel, b.vel), (a.omega, b.omega)):
+        assert max(abs(x - y) for x, y in zip(u, v)) < 1e-9, (u, v)
+    assert abs(ref.kf.P - late.kf.P).max() < 1e-9
+    # Dropping the late samples instead (the filter before) leaves it measurably elsewhere.
+    drop = StateEstimator(PROFILE, 1.0, act_sigma=5e-4)
+    for i, (t, pos, att, (F, rates, t_act)) in enumerate(ticks):
+        _feed(drop, [s for j, s in enumerate([(t, *pos), (t, *att)]) if not (j == 0 and i % 3 == 1)
+                     and not (j == 1 and i % 7 == 2)])
+        drop.command_sent(F, rates, t_act)
+    assert max(abs(x - y) for x, y in zip(a.vel, drop.state().vel)) > 1e-4
 
 
 def test_nan_and_inf_measurements_are_rejected():

@@ -180,6 +180,12 @@ UNKNOWN_ANG_ACCEL_NOISE = 8.0   # rad/s² /√Hz
 MAX_STEP = 0.01            # s, longest prediction sub-step
 ACT_QUANTUM = 5e-4         # s: a command's act time is rounded to this (the plant's rate loop runs at 1 kHz)
 REINIT_GAP = 0.5           # s, a longer silence re-initialises the filter
+# Out-of-sequence measurements: a sample older than the estimate by up to OOSM_HORIZON (vehicle time) is
+# fused by re-filtering from the last checkpoint before it (kept after every update) through every later
+# sample and command switch.  Dropping such samples, as the filter did, wasted 71 % of the ticks under 20 ms
+# of jitter at 250 Hz (fault proxy, README "Real time").  Older ones are counted and ignored: the timing watch
+# (runtime/core.py DELAY_HOLD) brakes before they matter.
+OOSM_HORIZON = 0.1
 INIT_DIST_SIGMA = (2.0, 5.0)   # prior 1-σ of d (m/s²) and δ (rad/s²)
 R_FLOOR = 1e-4             # a noise-free plant still needs a well-conditioned filter
 # The η-dependent Jacobian entries, in the order _predict_step fills them.
@@ -189,10 +195,26 @@ _JFLAT = _JR * N + _JC        # the same entries in the flattened (C-order) A
 _H_CACHE_MAX = 64             # distinct sub-step lengths remembered (ms timestamps give a handful)
 
 
+@dataclass(frozen=True)
+class _Checkpoint:
+    """The filter after the update at vehicle time t (what re-filtering starts again from)."""
+    t: float
+    x: np.ndarray
+    P: np.ndarray
+    F_cmd: float
+    rates_cmd: tuple
+    gusty: bool
+    nis: float
+    nis_t: float | None
+    d_hist: list
+    switch_seq: int
+
+
 @dataclass
 class EstimatorCounters:
     updates: int = 0           # measurements (messages) accepted
-    out_of_order: int = 0      # older than the estimate, or not newer than the last of their kind
+    out_of_order: int = 0      # duplicated, or older than the estimate by more than OOSM_HORIZON
+    late_fused: int = 0        # older than the estimate, fused by re-filtering (of `updates`)
     rejected: int = 0          # non-finite values or timestamp
     reinitialised: int = 0     # gaps longer than REINIT_GAP
 
@@ -258,6 +280,12 @@ class StateEstimator:
         self._pending: dict[str, np.ndarray] = {}
         self._queue: list[tuple[float, tuple]] = []   # (vehicle time it acts, (F, rates)) of commands in flight
         self._pending_t = 0.0
+        # Re-filtering (OOSM_HORIZON): checkpoints after each update, the samples fused since, and the input
+        # switches made since (numbered, so that a checkpoint knows which came after it).
+        self._hist: list[_Checkpoint] = []
+        self._meas: list[tuple[float, str, np.ndarray]] = []
+        self._switches: list[tuple[int, float, tuple]] = []
+        self._switch_seq = 0
         self._reset_prior()
 
     # -- inputs ---------------------------------------------------------------------------
@@ -275,6 +303,7 @@ class StateEstimator:
         if not self.input_known:
             self.input_known = True
             t_act = None               # from now on: there was no known command to switch from
+            self._forget_history()     # re-filtering never crosses a change of what the input is
         if t_act is None or self.t is None or t_act <= self.t:
             self._switch(cmd)
             self._queue.clear()
@@ -290,6 +319,7 @@ class StateEstimator:
         self._flush()
         self.input_known = False
         self._queue.clear()
+        self._forget_history()
 
     def update_position(self, t: float, pos, vel) -> bool:
         """LOCAL_POSITION_NED at vehicle time t (s): accepted (True) or counted and ignored."""
@@ -342,7 +372,14 @@ class StateEstimator:
             return False
         if self._pending and (t != self._pending_t or kind in self._pending):
             self._flush()
-        if t <= self._last[kind] or (self.t is not None and t < self.t):
+        if self.t is not None and t < self.t:
+            if not self._fuse_late(kind, t, z):
+                self.counters.out_of_order += 1
+                return False
+            self.counters.updates += 1
+            self.counters.late_fused += 1
+            return True
+        if t <= self._last[kind]:
             self.counters.out_of_order += 1
             return False
         self._last[kind] = t
@@ -375,6 +412,8 @@ class StateEstimator:
             self._have[k] = True
         if not pend:
             self.kf.x[5, 0] = wrap_pi(self.kf.x[5, 0])
+            if fresh and self._have["pos"] and self._have["att"]:
+                self._checkpoint(t, {})     # the first estimate: a late sample may re-filter from here
             return
         if len(pend) == 2:
             z = np.concatenate((pend["pos"], pend["att"]))
@@ -390,6 +429,60 @@ class StateEstimator:
         x[5, 0] = wrap_pi(float(x[5, 0]))
         if nis is not None:
             self._watch_gusts(t, nis)
+        self._checkpoint(t, pend)
+
+    # -- out-of-sequence measurements (OOSM_HORIZON) ----------------------------------------------
+    def _checkpoint(self, t: float, fused: dict[str, np.ndarray]) -> None:
+        """Remember the samples just fused and the filter after them; forget what the horizon no longer needs
+        (the newest checkpoint older than the horizon stays: a late sample re-filters from it)."""
+        for kind, z in fused.items():
+            self._meas.append((t, kind, z.copy()))
+        self._hist.append(_Checkpoint(t, self._xv.copy(), self.kf.P.copy(), self.F_cmd, self.rates_cmd, self.gusty,
+                                      self._nis, self._nis_t, list(self._d_hist), self._switch_seq))
+        hist = self._hist
+        old = 0
+        while old + 1 < len(hist) and hist[old + 1].t < t - OOSM_HORIZON:
+            old += 1
+        if old:
+            del hist[:old]
+            t0, seq0 = hist[0].t, hist[0].switch_seq
+            self._meas = [m for m in self._meas if m[0] > t0]
+            self._switches = [w for w in self._switches if w[0] > seq0]
+
+    def _forget_history(self) -> None:
+        self._hist, self._meas, self._switches = [], [], []
+
+    def _fuse_late(self, kind: str, t: float, z: np.ndarray) -> bool:
+        """Fuse a sample older than the estimate: back to the newest checkpoint before it, then every sample
+        since (the late one in its place) and every input switch since, in time order.  The result is the
+        filter that would have run had the samples come in order.  False: too old, or a duplicate."""
+        if t < self.t - OOSM_HORIZON or any(m[0] == t and m[1] == kind for m in self._meas):
+            return False
+        i = len(self._hist) - 1
+        while i >= 0 and self._hist[i].t >= t:
+            i -= 1
+        if i < 0:
+            return False
+        cp = self._hist[i]
+        later = sorted([m for m in self._meas if m[0] > cp.t] + [(t, kind, z)], key=lambda m: m[0])
+        # Switches made after the checkpoint happen again at their times, ahead of the commands still in flight.
+        self._queue = [(te, cmd) for seq, te, cmd in self._switches if seq > cp.switch_seq] + self._queue
+        self._switches = [w for w in self._switches if w[0] <= cp.switch_seq]
+        self._meas = [m for m in self._meas if m[0] <= cp.t]
+        del self._hist[i + 1:]
+        self._xv[:] = cp.x
+        self.kf.P = cp.P.copy()
+        self.t, self.F_cmd, self.rates_cmd, self.gusty = cp.t, cp.F_cmd, cp.rates_cmd, cp.gusty
+        self._nis, self._nis_t, self._d_hist = cp.nis, cp.nis_t, list(cp.d_hist)
+        j = 0
+        while j < len(later):                 # one update per timestamp, as in order
+            ts = later[j][0]
+            while j < len(later) and later[j][0] == ts:
+                self._pending[later[j][1]] = later[j][2].copy()
+                j += 1
+            self._pending_t = ts
+            self._flush()
+        return True
 
     def _watch_gusts(self, t: float, nis: float) -> None:
         """Switch the disturbance model between calm and gusty (see GUST_ACCEL_NOISE)."""
@@ -455,6 +548,7 @@ class StateEstimator:
         self._have = {"pos": False, "att": False}
         self._queue = []
         self._nis_t, self._d_hist = None, []
+        self._forget_history()
 
     def state_at(self, t: float) -> VehicleState:
         """The estimate predicted to vehicle time t (≥ its own) under the commands sent, without
@@ -462,10 +556,12 @@ class StateEstimator:
         self._flush()
         if self.t is None or t <= self.t:
             return self.state()
-        saved = (self._xv.copy(), self.kf.P.copy(), self.t, self.F_cmd, self.rates_cmd, list(self._queue))
+        saved = (self._xv.copy(), self.kf.P.copy(), self.t, self.F_cmd, self.rates_cmd, list(self._queue),
+                 len(self._switches), self._switch_seq)
         self._predict_to(t)
         out = self.state()
-        x, P, self.t, self.F_cmd, self.rates_cmd, self._queue = saved
+        x, P, self.t, self.F_cmd, self.rates_cmd, self._queue, n_sw, self._switch_seq = saved
+        del self._switches[n_sw:]
         self._xv[:] = x
         self.kf.P = P
         return out
@@ -491,6 +587,9 @@ class StateEstimator:
             if g.any():
                 self.kf.P[OMG, OMG] += (self.act_sigma ** 2) * np.outer(g, g)
         self.F_cmd, self.rates_cmd = cmd
+        if self.t is not None:
+            self._switch_seq += 1
+            self._switches.append((self._switch_seq, self.t, cmd))
 
     def _predict(self, dt: float) -> None:
         if dt <= 0.0:
