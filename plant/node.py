@@ -338,6 +338,11 @@ class Node:
             if self._for_us(msg):
                 self._param(t, msg)
             return None
+        if t == "TIMESYNC":
+            # As PX4 and ArduPilot: a request (tc1 0) is answered at once with our clock, its ts1 echoed.
+            if msg.tc1 == 0:
+                self.send(mavlink.MAVLink_timesync_message(int(self.v.time_ms) * 1_000_000, msg.ts1))
+            return None
         if t == "SET_MODE":
             if msg.target_system in (0, SYSTEM_ID):
                 self._set_mode(msg.get_srcSystem(), msg.get_srcComponent(), 11, msg.base_mode, msg.custom_mode)

@@ -153,3 +153,42 @@ def test_late_reordered_samples_count_as_delay_but_a_resent_tick_does_not():
     for w, s in arrivals:                                     # 50 ms jitter: delivered in arrival order
         c2.observe(s, 50.0 + w)
     assert 0.04 < c2.delay_p95() < 0.05, c2.delay_p95()
+
+
+def _link(rng, *, up=(0.005, 0.020), down=(0.005, 0.020), n=800):
+    """A clock fed telemetry and TIMESYNC round trips over a link whose each direction delays by
+    min + U(0, jitter); returns the clock and the true mean delay of a command sent now (the downlink's
+    mean plus the uplink's smallest delay, which vehicle_time folds into its offset)."""
+    clock = VehicleClock()
+    arrivals = sorted((0.004 * k + up[0] + rng.uniform(0.0, up[1]), 0.004 * k) for k in range(n))
+    for i, (w, s) in enumerate(arrivals):
+        clock.observe(s, 20.0 + w)
+        if i % 25 == 0:                       # 10 Hz of TIMESYNC: out on the downlink, back on the uplink
+            rtt = down[0] + rng.uniform(0.0, down[1]) + up[0] + rng.uniform(0.0, up[1])
+            clock.round_trip(20.0 + w, rtt)
+    return clock, up[0] + down[0] + down[1] / 2
+
+
+def test_the_round_trip_gives_when_a_command_acts_and_how_uncertain_that_is():
+    """With 5 ms each way and 20 ms of jitter both ways (the fault proxy's 10 %-loss case) a command acts
+    about 20 ms after vehicle_time(now): the lead from TIMESYNC and the uplink's delays finds it within a few
+    ms (without it the prediction was that much early), and the jitter's spread is the act time's σ."""
+    clock, truth = _link(random.Random(3))
+    assert abs(clock.act_lead() - truth) < 0.004, (clock.act_lead(), truth)
+    assert 0.004 < clock.act_jitter() < 0.008, clock.act_jitter()          # 20 ms/√12 = 5.8 ms
+    # A clean uplink and a jittery downlink: only the round trips show the downlink's spread.
+    clock, truth = _link(random.Random(4), up=(0.001, 0.0), down=(0.002, 0.020))
+    assert clock.act_jitter() > 0.004 and abs(clock.act_lead() - truth) < 0.004, (clock.act_jitter(), clock.act_lead())
+
+
+def test_without_timesync_answers_the_lead_is_zero():
+    clock = VehicleClock()
+    feed(clock, random.Random(5), 0.0, 1.0, 300)
+    assert clock.act_lead() == 0.0
+    clock.round_trip(2.0, 0.010)
+    clock.round_trip(2.1, 0.012)
+    assert clock.act_lead() == 0.0                # fewer than three round trips: not trusted yet
+    clock.round_trip(2.2, 0.011)
+    assert 0.009 < clock.act_lead() < 0.012
+    clock.reset()
+    assert clock.act_lead() == 0.0

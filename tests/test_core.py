@@ -194,3 +194,36 @@ def test_a_parameter_that_makes_the_law_adjust_says_so():
     adj = core.barriers.adjustments()
     assert any(n.startswith("lateral_velocity") for n in adj) and any(n.startswith("tilt") for n in adj)
     assert all(f"adjusted: {n}" in notes for n in adj), (adj, notes)
+
+
+def test_the_round_trip_is_measured_with_timesync_and_moves_the_act_time():
+    """Once bound, the companion asks the vehicle for TIMESYNC every TIMESYNC_PERIOD (real time only); the
+    vehicle's answers to it are the companion's (not forwarded), and the round trip moves the act time later by
+    what a command spends on the way.  Another client's answers pass to the ground."""
+    from companion.runtime.core import TIMESYNC_PERIOD, VEHICLE
+    core = _engaged_core(defer=False)
+    now = 0.0
+    for k in range(100):
+        now += 0.004
+        tick(core, 1000 + 4 * k, 0.0, now)
+    before = core.act_time(now) - core.estimator.t
+    asked = []
+    t_end = now + 1.0
+    while now < t_end:
+        now += 0.004
+        for o in core.tick(now):
+            if o.to == VEHICLE and o.msg is not None and o.msg.get_type() == "TIMESYNC":
+                asked.append(o.msg)
+    assert 9 <= len(asked) <= 11 and all(m.tc1 == 0 for m in asked), len(asked)
+    assert abs(1.0 / len(asked) - TIMESYNC_PERIOD) < 0.02
+    t = 1396
+    for m in asked[-5:]:                     # answered 30 ms after it was asked, vehicle time in tc1
+        t += 4
+        tick(core, t, 0.0, now)
+        out = feed(core, mavlink.MAVLink_timesync_message(t * 1_000_000, m.ts1), m.ts1 / 1e9 + 0.030)
+        assert not any(o.to == GROUND for o in out), "our own TIMESYNC answer went to the ground"
+    lead = core.clock.act_lead()
+    assert 0.02 < lead < 0.031, lead
+    assert core.act_time(now) - core.estimator.t > before
+    other = feed(core, mavlink.MAVLink_timesync_message(5_000_000, 123), now)
+    assert [o.raw for o in other if o.to == GROUND], "another client's TIMESYNC answer was not forwarded"

@@ -185,6 +185,11 @@ def test_arm_offboard_stream_rates_timeout_hold_and_resume(tmp_path, client):
                               pump=pump) == apm.MAV_RESULT_ACCEPTED
         assert client.wait_for(lambda m: m.get_type() == "AUTOPILOT_VERSION", 2.0, pump) is not None
         assert client.command(512, 4242, pump=pump) == apm.MAV_RESULT_UNSUPPORTED
+        # TIMESYNC, as PX4 and ArduPilot answer it: our ts1 echoed, the vehicle's clock (ns) in tc1.
+        client.conn.mav.timesync_send(0, 777_000_123)
+        ts = client.wait_for(lambda m: m.get_type() == "TIMESYNC" and m.ts1 == 777_000_123, 2.0, pump)
+        hb_ms = last(client, "ATTITUDE").time_boot_ms
+        assert ts is not None and ts.tc1 > 0 and abs(ts.tc1 / 1e6 - hb_ms) < 500, (ts, hb_ms)
         assert client.command(410, pump=pump) == apm.MAV_RESULT_UNSUPPORTED
         # A disarm for another system is ignored (no ACK, still armed).
         assert client.command(400, 0, 21196, target=(7, 1), pump=pump, timeout=1.0) is None

@@ -24,6 +24,18 @@ beyond the smallest is kept for a second (``delay_p95``), reordered ones too (th
 with 50 ms of jitter 80 % of the telemetry arrived out of order, and counting only the newest stamps
 saw no delay at all); an exact re-send of the newest is not counted.
 
+The minimum filter folds the uplink's smallest delay into the offset, so ``vehicle_time(now)`` is the
+vehicle's time now *less* that delay, and a command sent now acts one downlink delay after now.  Neither
+is visible in the telemetry alone: with a constant 5 ms each way (the fault proxy) the predicted act time
+was 10 ms early, and with 20 ms of jitter about 20 ms early.  The round trip is measured with MAVLink's
+TIMESYNC (the companion asks at 10 Hz, PX4, ArduPilot and the plant answer; ``round_trip``), and
+
+    act lead = E[round trip] − E[uplink delay beyond its smallest]     (= uplink smallest + E[downlink])
+
+(medians, as the loop's delays are skewed), with the downlink's jitter as its spread: the larger of the
+uplink's (a symmetric link) and what the round trips' variance leaves after the uplink's.  Without TIMESYNC
+answers the lead is 0, as before (loopback: a fraction of a ms).
+
 Pure: fed (stamp, wall) pairs; no clock of its own.  Block minima keep the cost O(1) per sample.
 """
 from __future__ import annotations
@@ -35,6 +47,7 @@ WINDOW = 0.5          # s of wall time the minima are kept
 RATE_SPAN = 0.2       # s: the window must span this much before the rate is estimated from it
 DELAY_WINDOW = 1.0    # s of wall time the delays are kept for delay_p95
 DELAY_EVERY = 0.05    # s of arrivals between recomputations of delay_p95
+RTT_WINDOW = 3.0      # s of wall time the TIMESYNC round trips are kept
 
 
 @dataclass
@@ -44,13 +57,16 @@ class VehicleClock:
     _offset: float | None = None
     newest: float | None = None                         # the newest vehicle stamp seen (s)
     _delays: list = field(default_factory=list)         # [(wall, delay beyond the smallest)] over DELAY_WINDOW
-    _p95: tuple | None = None                           # (wall of the newest delay it saw, value): a cache
+    _p95: tuple | None = None                           # (wall of the newest delay it saw, p95, median, var)
+    _rtts: list = field(default_factory=list)           # [(wall, round trip s)] over RTT_WINDOW
+    _rtt_stats: tuple | None = None                     # (count, median, variance): a cache
 
     def reset(self) -> None:
         """The vehicle's clock restarted (a reboot): forget everything."""
         self._blocks.clear()
         self._delays.clear()
-        self._p95 = None
+        self._rtts.clear()
+        self._p95 = self._rtt_stats = None
         self._offset = self.newest = None
         self.rate = 1.0
 
@@ -87,14 +103,53 @@ class VehicleClock:
     def delay_p95(self) -> float:
         """The 95th percentile, over the last DELAY_WINDOW s, of each sample's delay beyond the smallest one
         (jitter and added delay: what the prediction has to cover); 0 before there are 20 samples."""
+        return self._delay_stats()[0]
+
+    def _delay_stats(self) -> tuple[float, float, float]:
+        """(p95, median, variance) of the uplink's delays beyond the smallest; zeros before 20 samples."""
         dl = self._delays
         if len(dl) < 20:
-            return 0.0
+            return 0.0, 0.0, 0.0
         # Sorting a second of samples costs ~30 µs: once per DELAY_EVERY of arrivals, not per decision.
         if self._p95 is None or dl[-1][0] - self._p95[0] >= DELAY_EVERY:
             d = sorted(x for _, x in dl)
-            self._p95 = (dl[-1][0], d[int(0.95 * (len(d) - 1))])
-        return self._p95[1]
+            mean = sum(d) / len(d)
+            self._p95 = (dl[-1][0], d[int(0.95 * (len(d) - 1))], d[len(d) // 2],
+                         sum((x - mean) ** 2 for x in d) / len(d))
+        return self._p95[1:]
+
+    def round_trip(self, wall: float, rtt: float) -> None:
+        """A TIMESYNC answered: ``rtt`` wall seconds from our request to the vehicle's answer, received at ``wall``."""
+        if not rtt >= 0.0:
+            return
+        r = self._rtts
+        r.append((wall, rtt))
+        while wall - r[0][0] > RTT_WINDOW:
+            r.pop(0)
+        self._rtt_stats = None
+
+    def _round_trip_stats(self) -> tuple[int, float, float]:
+        if self._rtt_stats is None:
+            d = sorted(x for _, x in self._rtts)
+            n = len(d)
+            mean = sum(d) / n if n else 0.0
+            self._rtt_stats = (n, d[n // 2] if n else 0.0, sum((x - mean) ** 2 for x in d) / n if n else 0.0)
+        return self._rtt_stats
+
+    def act_lead(self) -> float:
+        """Vehicle seconds from ``vehicle_time(now)`` to when a command sent now acts (module docstring); 0
+        until three TIMESYNC round trips are in."""
+        n, rtt, _ = self._round_trip_stats()
+        if n < 3:
+            return 0.0
+        return max(0.0, rtt - self._delay_stats()[1]) * self.rate
+
+    def act_jitter(self) -> float:
+        """1-σ (vehicle s) of when a command sent now acts: the downlink's jitter (module docstring)."""
+        _, _, var_up = self._delay_stats()
+        n, _, var_rtt = self._round_trip_stats()
+        var_down = max(var_up, var_rtt - var_up) if n >= 3 else var_up
+        return var_down ** 0.5 * self.rate
 
     def vehicle_time(self, wall: float) -> float | None:
         """The vehicle's time at wall time ``wall`` (None before the first sample)."""

@@ -99,11 +99,15 @@ MAX_LEAD = 0.1
 # bundled plant's 1 ms physics step; the clock's own error is 0–1 ms, 10th–90th percentile): the
 # estimator's input switch time is uncertain by this 1-σ (estimator.act_sigma; 0 in lockstep).
 ACT_SIGMA = 5e-4
+# The round trip to the vehicle (MAVLink TIMESYNC, asked this often in real time): with the uplink's delays it
+# gives when a command acts, and how uncertain that is (runtime/clock.py act_lead, act_jitter).
+TIMESYNC_PERIOD = 0.1
+TIMESYNC_KEEP = 2.0          # s an unanswered request is remembered
 # Timing it cannot cover: when telemetry arrives late by more than DELAY_HOLD (95th percentile over 1 s of
 # each sample's delay beyond the smallest, runtime/clock.py), the estimate is several ticks old and the
 # commander's nominal was made on older data still: the companion brakes to a hold through the barriers
 # and says so, and resumes once the delay has stayed below DELAY_RESUME for TIMING_RESUME s.
-DELAY_HOLD = 0.03
+DELAY_HOLD = 0.04
 TIMING_RESUME = 2.0
 DELAY_RESUME = 0.8 * DELAY_HOLD
 
@@ -197,6 +201,8 @@ class CompanionCore:
         self._announce_due = False          # announce QS_* as the vehicle's (component 1) once its count is known
         self._last_ftp: float | None = None  # wall time of the vehicle's newest MAVLink FTP frame
         self._next_hb_ask = 0.0
+        self._next_timesync = 0.0
+        self._timesync_sent: dict[int, float] = {}     # ts1 (ns) of our TIMESYNC requests -> wall time sent
         self.autopilot: int | None = None
         # Vehicle dialect, from the autopilot's HEARTBEAT: "px4" | "ardupilot" | "generic".  ArduCopter
         # reads SET_ATTITUDE_TARGET.thrust as a climb-rate demand unless GUID_OPTIONS bit 3 makes it
@@ -322,6 +328,9 @@ class CompanionCore:
             self.counters.foreign_system += 1
             return self._say(mavlink.MAV_SEVERITY_WARNING, f"dropped {mtype} from system {src} on the vehicle link: "
                              f"bound to system {self.system_id}", key="foreign", now=now)
+        if mtype == "TIMESYNC" and msg.tc1 != 0 and msg.ts1 in self._timesync_sent:
+            self.clock.round_trip(now, now - self._timesync_sent.pop(msg.ts1))
+            return bind                      # the answer to our own request: not the ground's
         out = [Out(GROUND, raw=raw)] + bind
         self.counters.to_ground += 1
         if not self.bound or (comp != COMP_AUTOPILOT and mtype != "FILE_TRANSFER_PROTOCOL"):
@@ -358,8 +367,10 @@ class CompanionCore:
             t = msg.time_boot_ms / 1000.0
             if self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
                                               (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
-                self._att_t = t
                 self._last_tlm_wall = now
+                if t < self._newest_stamp:
+                    return out              # a late sample: fused (estimator OOSM), not a new tick
+                self._att_t = t
                 if self._pos_t != t:
                     self._unpaired += 1
                 if self._pos_t == t or self._unpaired > 3:
@@ -367,8 +378,10 @@ class CompanionCore:
         elif mtype == "LOCAL_POSITION_NED":
             t = msg.time_boot_ms / 1000.0
             if self.estimator.update_position(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)):
-                self._pos_t = t
                 self._last_tlm_wall = now
+                if t < self._newest_stamp:
+                    return out
+                self._pos_t = t
                 if self._att_t == t:
                     self._unpaired = 0
                     out += self._on_tick(t, now)
@@ -527,7 +540,7 @@ class CompanionCore:
         if self.cfg.lockstep_wait > 0:
             return t
         v = self.clock.vehicle_time(now)
-        return t if v is None else min(max(v, t), t + MAX_LEAD)
+        return t if v is None else min(max(v + self.clock.act_lead(), t), t + MAX_LEAD)
 
     def _answer(self, now: float) -> list[Out]:
         """Certify the newest nominal on the newest estimate, predicted (under the commands already
@@ -538,6 +551,8 @@ class CompanionCore:
         if self.rate_low is not None and self.rate_low < RATE_MIN_HZ:
             return []                        # too few ticks to keep the promise: the vehicle's failsafe holds
         t_act = self.act_time(now)
+        if self.cfg.lockstep_wait <= 0:
+            self.estimator.act_sigma = math.hypot(ACT_SIGMA, self.clock.act_jitter())
         state = self.estimator.state_at(t_act)
         res = self.filter.on_state(state)
         if res is None:                      # nominal stale: the commander is silent
@@ -878,6 +893,14 @@ class CompanionCore:
                 out += self._say(mavlink.MAV_SEVERITY_CRITICAL, "could not set the vehicle's offboard-loss failsafe ("
                                  + ", ".join(self._failsafe_want) + "): if this companion stops, it may coast")
                 self._failsafe_want = {}
+        if self.bound and self.cfg.lockstep_wait <= 0 and now >= self._next_timesync:
+            self._next_timesync = now + TIMESYNC_PERIOD
+            sent = self._timesync_sent
+            for ts1 in [k for k, w in sent.items() if now - w > TIMESYNC_KEEP]:
+                del sent[ts1]
+            ts1 = max(int(now * 1e9), max(sent, default=0) + 1)
+            sent[ts1] = now
+            out.append(Out(VEHICLE, msg=mavlink.MAVLink_timesync_message(0, ts1)))
         if self.autopilot is None and now >= self._next_hb_ask:
             # Until the vehicle's HEARTBEAT (its dialect, mode, armed state) nothing can be made safe: ask for one
             # (REQUEST_MESSAGE 0; PX4, ArduPilot and the plant answer) rather than wait up to its 1 s period --
