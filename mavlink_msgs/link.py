@@ -76,6 +76,14 @@ def _reset_parser(p: mavlink.MAVLink) -> bool:
     return partial
 
 
+def frame(encoder: mavlink.MAVLink, msg) -> bytes:
+    """``msg`` framed by ``encoder`` (its ids, sequence number and signing), the sequence advanced."""
+    data = msg.pack(encoder)
+    # pack() stamps encoder.seq but only MAVLink.send() advances it; we never call send().
+    encoder.seq = (encoder.seq + 1) % 256
+    return data
+
+
 class Link:
     """One MAVLink endpoint.  ``recv()`` returns everything pending; ``send()`` never blocks."""
 
@@ -242,10 +250,7 @@ class Link:
     # -- sending -----------------------------------------------------------------------
     def encode(self, msg) -> bytes:
         """Frame ``msg`` with this link's system/component id and sequence number."""
-        data = msg.pack(self.encoder)
-        # pack() stamps encoder.seq but only MAVLink.send() advances it; we never call send().
-        self.encoder.seq = (self.encoder.seq + 1) % 256
-        return data
+        return frame(self.encoder, msg)
 
     def send(self, msg) -> bytes:
         data = self.encode(msg)

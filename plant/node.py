@@ -298,17 +298,21 @@ class Node:
         out = []
         for link in self.links:
             for rx in link.recv():
-                try:
-                    sp = self.handle(rx.msg)
-                except Exception as e:     # a message we mishandle must not bring the vehicle down
-                    self.counters.handler_errors += 1
-                    self._reject("message", f"{rx.msg.get_type()} raised {type(e).__name__}: {e}")
-                    if self.counters.handler_errors <= 3:
-                        traceback.print_exc(file=self.log)
-                    continue
+                sp = self.receive(rx.msg)
                 if sp is not None:
                     out.append(sp)
         return out
+
+    def receive(self, msg) -> AttitudeTarget | None:
+        """One decoded message: handled, and the setpoint it carries if valid and addressed to us."""
+        try:
+            return self.handle(msg)
+        except Exception as e:     # a message we mishandle must not bring the vehicle down
+            self.counters.handler_errors += 1
+            self._reject("message", f"{msg.get_type()} raised {type(e).__name__}: {e}")
+            if self.counters.handler_errors <= 3:
+                traceback.print_exc(file=self.log)
+            return None
 
     def handle(self, msg) -> AttitudeTarget | None:
         t = msg.get_type()
@@ -479,7 +483,7 @@ class Node:
             self._announce(msg)
         self.publish_tick()
 
-    def _apply(self, sp: AttitudeTarget) -> None:
+    def apply_setpoint(self, sp: AttitudeTarget) -> None:
         why = self.v.autopilot.refuses_setpoint(self.v.on_ground)
         if why is not None:
             # ArduCopter drops an attitude target it cannot use now, silently; we count it and say so.
@@ -515,7 +519,7 @@ class Node:
                     # the companion and the pilot start: measured, 1 s at 1.8 m/s, +0.34 m unavoidable).
                     first = self._wait_answer(first=True)
                     if first is not None:
-                        self._apply(first)
+                        self.apply_setpoint(first)
                 self._run_realtime()
         finally:
             wall = time.monotonic() - wall0
@@ -542,27 +546,32 @@ class Node:
                 self.counters.overruns += 1
                 wall0, steps0 = time.monotonic(), v.steps
                 target = v.steps
-            n = 0
-            while v.steps < target and n < 10 * spt and not self._done():
-                ended, msg = v.advance_step()
-                n += 1
-                if ended:
-                    if msg:
-                        self._announce(msg)
-                    self.publish_tick()
+            self.advance_to(target, 10 * spt)
             for sp in self.poll():
-                self._apply(sp)
+                self.apply_setpoint(sp)
             self.report()
             if v.steps >= target:    # caught up: sleep until the next tick is due, waking for input
                 due = wall0 + ((v.steps // spt + 1) * spt - steps0) / rate
                 wait_any(self.links, max(0.0, due - time.monotonic()))
+
+    def advance_to(self, target: int, max_steps: int) -> None:
+        """Physics towards step ``target`` (at most ``max_steps`` of it now), publishing each tick that ends."""
+        v = self.v
+        n = 0
+        while v.steps < target and n < max_steps and not self._done():
+            ended, msg = v.advance_step()
+            n += 1
+            if ended:
+                if msg:
+                    self._announce(msg)
+                self.publish_tick()
 
     def _run_lockstep(self) -> None:
         first = True
         while not self._done():
             answer = self._wait_answer(first)
             if answer is not None:
-                self._apply(answer)
+                self.apply_setpoint(answer)
                 first = False
             if self._done():
                 break

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from mavlink_msgs.attitude import rotmat_to_euler
 from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
-from mavlink_msgs.link import Link, wait_any
+from mavlink_msgs.link import Link, frame, wait_any
 from mavlink_msgs.profile import ProfileError, _num, check_keys
 from mavlink_msgs.tlog import TlogWriter
 
@@ -109,18 +109,13 @@ class CompanionProcess:
 
     def dispatch(self, outs) -> None:
         for o in outs:
-            if o.msg is not None:
-                self.encoder.srcSystem = self.core.system_id
-                self.encoder.srcComponent = o.component or COMP_ONBOARD_COMPUTER
-                try:
-                    data = self.vehicle.encode(o.msg)   # advances our one sequence number
-                except (struct.error, OverflowError, ValueError) as e:
-                    # Nothing we send may crash us: say what could not be packed and go on.
-                    self.encode_errors += 1
-                    self.log(f"[companion] could not encode {o.msg.get_type()}: {e}", file=sys.stderr)
-                    continue
-            else:
-                data = o.raw
+            try:
+                data = out_bytes(self.core, self.encoder, o)
+            except (struct.error, OverflowError, ValueError) as e:
+                # Nothing we send may crash us: say what could not be packed and go on.
+                self.encode_errors += 1
+                self.log(f"[companion] could not encode {o.msg.get_type()}: {e}", file=sys.stderr)
+                continue
             if self.tlog and o.msg is not None:
                 self.tlog.write(data)
             if o.to == VEHICLE:
@@ -298,9 +293,19 @@ def banner(core: CompanionCore, vehicle: str, commander: str, gcs: list[str]) ->
     return "\n".join(lines)
 
 
+def out_bytes(core: CompanionCore, encoder, o) -> bytes:
+    """One output as bytes: the raw frame it forwards, or its message framed as the vehicle's system and our
+    component (or the one it names), with our one sequence number (``encoder``, advanced)."""
+    if o.msg is None:
+        return o.raw
+    encoder.srcSystem = core.system_id
+    encoder.srcComponent = o.component or COMP_ONBOARD_COMPUTER
+    return frame(encoder, o.msg)
+
+
 def make_core(profile, cfg: CoreConfig, barrier_configs, noise_scale: float = 1.0) -> CompanionCore:
     return CompanionCore(profile, BarrierSet(profile, barrier_configs), cfg, noise_scale=noise_scale)
 
 
-__all__ = ["CompanionProcess", "load_config", "make_core", "banner", "DEFAULT_VEHICLE", "DEFAULT_COMMANDER",
+__all__ = ["CompanionProcess", "load_config", "make_core", "out_bytes", "banner", "DEFAULT_VEHICLE", "DEFAULT_COMMANDER",
            "DEFAULT_GCS", "GROUND"]
