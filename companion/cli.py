@@ -3,6 +3,7 @@
     safety-companion sim --scenario NAME|FILE|all [--out DIR] [--no-filter] [--noise none|X] ...
     safety-companion fly --connect CONN --scenario NAME|FILE [--rate-hz tick|HZ] [--duration S] ...
     safety-companion identify --connect CONN --base-profile NAME|FILE --out FILE.toml [--dialect auto]
+    safety-companion netsim --scenario NAME|FILE|all [--faults "OPTIONS"] [--seeds 1,2,3] [--rate-hz HZ]
     safety-companion bench [--steps N] [--seconds S] [--json FILE] [--parts stages,latency,...]
 
 Bad profiles, scenarios or options are a clear message on stderr and exit status 2.
@@ -14,6 +15,7 @@ import sys
 
 try:    # Ctrl-C while Python imports us (before main() runs): one line, exit 130, as main() does
     import argparse
+    import dataclasses
     import math
     import signal
     import time
@@ -256,25 +258,57 @@ def cmd_demo(args) -> int:
 
     faults = None
     if args.faults is not None:
-        faults = shlex.split(args.faults)
         if not args.realtime:
             print("safety-companion demo: --faults needs --realtime (a lockstep plant waits for every tick)",
                   file=sys.stderr)
             return 2
-        fp_args = build_parser().parse_args(["faultproxy", "--a", "udpout:127.0.0.1:9", "--b", "udpin:127.0.0.1:0",
-                                             *faults])
-        from .tools import faultproxy
-        try:
-            faultproxy.faults_from_args(fp_args)
-        except ValueError as e:
-            print(f"safety-companion demo: --faults: {e}", file=sys.stderr)
-            return 2
+        faults = shlex.split(args.faults)
+        _fault_options(faults)
     try:
         demo.demo(_scenarios(args.scenario or ["all"]), Path(args.out), noise=not args.no_noise,
                   realtime=args.realtime, quiet=args.quiet, rate_hz=args.rate_hz, seed=args.seed, faults=faults)
     except demo.DemoError as e:
         print(f"\nsafety-companion demo: {e}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _fault_options(words: list[str]):
+    """``faultproxy``'s fault options (a list of words) checked by its own parser: (faults per direction, seed or
+    None).  A bad option exits 2 with faultproxy's message, as the proxy itself would."""
+    from .tools import faultproxy
+
+    fp_args = build_parser().parse_args(["faultproxy", "--a", "udpout:127.0.0.1:9", "--b", "udpin:127.0.0.1:0", *words])
+    try:
+        return faultproxy.faults_from_args(fp_args), fp_args.seed
+    except ValueError as e:
+        print(f"safety-companion: --faults: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def cmd_netsim(args) -> int:
+    from .tools import netsim   # the composition: imports plant
+
+    faults, fault_seed = _fault_options(shlex.split(args.faults or ""))
+    cpu = netsim.Cpu(command=args.cpu_command_ms / 1e3)
+    rows = []
+    for name in _scenarios(args.scenario):
+        scn = load_scenario(name)
+        if args.duration is not None:
+            scn = dataclasses.replace(scn, duration=args.duration)
+        for seed in args.seeds:
+            r = netsim.fly(scn, faults=faults, fault_seed=seed if fault_seed is None else fault_seed, seed=seed,
+                           rate_hz=args.rate_hz or 250.0, cpu=cpu)
+            figs = "  ".join(f"{f.kind} {f.excess * 1e3:+.1f}" for f in r.figures)
+            print(f"{scn.name} seed {seed}: {figs}  (safe commands {r.safe_sent} for {r.ticks} ticks, late samples "
+                  f"fused {r.late_fused}, timing holds {r.timing_holds}, infeasible {r.infeasible})", flush=True)
+            rows.append(r)
+    worst = {}
+    for r in rows:
+        for f in r.figures:
+            worst[f.kind] = max(worst.get(f.kind, -math.inf), f.excess)
+    print("largest excess after entry on the truth (mm, mm/s, mrad): "
+          + ", ".join(f"{k} {v * 1e3:+.1f}" for k, v in worst.items()))
     return 0
 
 
@@ -436,6 +470,20 @@ def build_parser() -> argparse.ArgumentParser:
                    "e.g. \"--loss 0.1 --delay 5 --jitter 20 --seed 1\"")
     d.add_argument("--quiet", action="store_true", help="no progress")
     d.set_defaults(func=cmd_demo)
+
+    n = sub.add_parser("netsim", help="real time in virtual time: plant, companion and pilot as their processes run "
+                       "them, over the fault proxy's network model; deterministic, faster than the wall clock")
+    n.add_argument("--scenario", action="append", required=True,
+                   help="built-in, a TOML file, or 'all' (the paper's four); repeatable")
+    n.add_argument("--faults", metavar="OPTIONS", help="faultproxy's fault options, e.g. \"--loss 0.1 --delay 5 "
+                   "--jitter 20\" (its --seed: the network's draws; default each flight's seed)")
+    n.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=[1],
+                   help="the plant's noise seeds, comma-separated (default 1)")
+    n.add_argument("--rate-hz", type=_rate, metavar="HZ", help="the plant's telemetry rate (default 250)")
+    n.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    n.add_argument("--cpu-command-ms", type=float, default=0.8,
+                   help="modelled compute of a companion turn that makes a safe command (default 0.8 ms)")
+    n.set_defaults(func=cmd_netsim)
 
     c = sub.add_parser("campaign", help="thousands of randomized flights (Dask), judged on the truth by the "
                        "distance outside each set; a Parquet table, a summary and figures")
