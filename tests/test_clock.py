@@ -6,7 +6,7 @@ import random
 
 import pytest
 
-from companion.runtime.clock import WINDOW, VehicleClock
+from companion.runtime.clock import LOSS_MIN_FRAMES, WINDOW, SequenceLoss, VehicleClock
 from companion.tools import sim
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario
@@ -192,3 +192,27 @@ def test_without_timesync_answers_the_lead_is_zero():
     assert 0.009 < clock.act_lead() < 0.012
     clock.reset()
     assert clock.act_lead() == 0.0
+
+
+def test_sequence_gaps_are_the_share_lost_and_reordering_or_duplicates_are_not():
+    """MAVLink's 8-bit sequence: 1 frame in 5 skipped is 20 % lost, across the wrap at 255; a frame that comes
+    behind the newest (reordered) was not lost, and a duplicate of the newest adds nothing."""
+    loss = SequenceLoss()
+    wall, seq = 0.0, 200
+    for k in range(400):
+        seq = (seq + 1) % 256
+        wall += 0.004
+        if k % 5 == 4:
+            continue
+        loss.observe(seq, wall)
+        loss.observe(seq, wall)                  # a duplicate
+    assert abs(loss.share() - 0.2) < 0.01, loss.share()
+    ordered = SequenceLoss()
+    for k in range(300):
+        s = k + 1 if k % 2 == 0 else k - 1      # pairs swapped: every other frame comes late
+        ordered.observe(s % 256, k * 0.004)
+    assert ordered.share() < 0.01, ordered.share()
+    fresh = SequenceLoss()
+    for k in range(LOSS_MIN_FRAMES // 2):
+        fresh.observe(2 * k % 256, k * 0.004)   # half lost, but too few frames yet to say
+    assert fresh.share() == 0.0

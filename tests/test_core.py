@@ -152,7 +152,7 @@ def test_commands_the_vehicle_is_not_following_are_not_the_estimators_input():
 
 
 def test_telemetry_later_than_the_loop_covers_brakes_to_a_hold_and_resumes():
-    """Jitter of 0–60 ms on the telemetry (a 50 ms-jitter link): the delay's 95th percentile passes 30 ms within
+    """Jitter of 0–60 ms on the telemetry (a 50 ms-jitter link): the delay's 95th percentile passes DELAY_HOLD within
     the first second, the companion says so and answers with the braking hold through the barriers; back to
     clean timing, it resumes after 2 s of small delays.  5 ms of jitter never triggers it."""
     import random as _random
@@ -174,7 +174,7 @@ def test_telemetry_later_than_the_loop_covers_brakes_to_a_hold_and_resumes():
     assert any("telemetry late: delay p95" in t for t in said), said
     assert holds > 200 and core.hold == "timing" and core.counters.timing_holds == 1
     said, holds, k, w = fly(0.002, 4.0, core, k, w)
-    assert any("telemetry timing back" in t for t in said), said
+    assert any("link back" in t for t in said), said
     assert core.hold is None
 
 
@@ -214,8 +214,7 @@ def test_the_round_trip_is_measured_with_timesync_and_moves_the_act_time():
         for o in core.tick(now):
             if o.to == VEHICLE and o.msg is not None and o.msg.get_type() == "TIMESYNC":
                 asked.append(o.msg)
-    assert 9 <= len(asked) <= 11 and all(m.tc1 == 0 for m in asked), len(asked)
-    assert abs(1.0 / len(asked) - TIMESYNC_PERIOD) < 0.02
+    assert abs(len(asked) - 1.0 / TIMESYNC_PERIOD) <= 1 and all(m.tc1 == 0 for m in asked), len(asked)
     t = 1396
     for m in asked[-5:]:                     # answered 30 ms after it was asked, vehicle time in tc1
         t += 4
@@ -227,3 +226,27 @@ def test_the_round_trip_is_measured_with_timesync_and_moves_the_act_time():
     assert core.act_time(now) - core.estimator.t > before
     other = feed(core, mavlink.MAVLink_timesync_message(5_000_000, 123), now)
     assert [o.raw for o in other if o.to == GROUND], "another client's TIMESYNC answer was not forwarded"
+
+
+def test_unanswered_timesync_requests_are_the_uplink_loss_and_a_silent_vehicle_is_not_lossy():
+    """Requests not answered within TIMESYNC_KEEP are lost round trips; less the vehicle's own frames lost
+    (sequence gaps, none here) they are the share of our frames lost on the way to the vehicle.  A vehicle that
+    answers none (no TIMESYNC support) says nothing about loss: uplink_loss stays 0, or every command would
+    be taken as uncertain."""
+    from companion.runtime.core import VEHICLE
+    for answer_every in (None, 4):              # never / 3 of 4 answered
+        core = _engaged_core(defer=False)
+        now, t, n = 0.0, 1000, 0
+        while now < 8.0:
+            now += 0.004
+            t += 4
+            tick(core, t, 0.0, now)
+            for o in core.tick(now):
+                if o.to == VEHICLE and o.msg is not None and o.msg.get_type() == "TIMESYNC":
+                    n += 1
+                    if answer_every and n % answer_every:
+                        feed(core, mavlink.MAVLink_timesync_message(t * 1_000_000, o.msg.ts1), now + 0.002)
+        if answer_every is None:
+            assert core.uplink_loss() == 0.0
+        else:
+            assert abs(core.uplink_loss() - 0.25) < 0.03, core.uplink_loss()

@@ -40,6 +40,7 @@ Pure: fed (stamp, wall) pairs; no clock of its own.  Block minima keep the cost 
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 BLOCK = 0.05          # s of wall time per block minimum
@@ -48,6 +49,9 @@ RATE_SPAN = 0.2       # s: the window must span this much before the rate is est
 DELAY_WINDOW = 1.0    # s of wall time the delays are kept for delay_p95
 DELAY_EVERY = 0.05    # s of arrivals between recomputations of delay_p95
 RTT_WINDOW = 3.0      # s of wall time the TIMESYNC round trips are kept
+RT_LOSS_WINDOW = 5.0  # s of wall time over which the TIMESYNC requests lost are counted (100 at 20 Hz)
+LOSS_WINDOW = 2.0     # s of wall time over which the vehicle's frames lost are counted
+LOSS_MIN_FRAMES = 50  # frames the window must span before it says a share
 
 
 @dataclass
@@ -60,12 +64,14 @@ class VehicleClock:
     _p95: tuple | None = None                           # (wall of the newest delay it saw, p95, median, var)
     _rtts: list = field(default_factory=list)           # [(wall, round trip s)] over RTT_WINDOW
     _rtt_stats: tuple | None = None                     # (count, median, variance): a cache
+    _rt_outcomes: deque = field(default_factory=deque)  # (wall, answered) of each TIMESYNC request resolved
 
     def reset(self) -> None:
         """The vehicle's clock restarted (a reboot): forget everything."""
         self._blocks.clear()
         self._delays.clear()
         self._rtts.clear()
+        self._rt_outcomes.clear()
         self._p95 = self._rtt_stats = None
         self._offset = self.newest = None
         self.rate = 1.0
@@ -127,6 +133,26 @@ class VehicleClock:
         while wall - r[0][0] > RTT_WINDOW:
             r.pop(0)
         self._rtt_stats = None
+        self._resolved(wall, True)
+
+    def round_trip_lost(self, wall: float) -> None:
+        """A TIMESYNC request went unanswered (the caller's deadline)."""
+        self._resolved(wall, False)
+
+    def _resolved(self, wall: float, answered: bool) -> None:
+        o = self._rt_outcomes
+        o.append((wall, answered))
+        while wall - o[0][0] > RT_LOSS_WINDOW:
+            o.popleft()
+
+    def round_trip_loss(self) -> float | None:
+        """The share of TIMESYNC requests unanswered over RT_LOSS_WINDOW (lost either way); None before 20, or
+        with none answered (a vehicle that does not answer TIMESYNC: unknown, not lost)."""
+        o = self._rt_outcomes
+        lost = sum(1 for _, ok in o if not ok)
+        if len(o) < 20 or lost == len(o):
+            return None
+        return lost / len(o)
 
     def _round_trip_stats(self) -> tuple[int, float, float]:
         if self._rtt_stats is None:
@@ -159,3 +185,45 @@ class VehicleClock:
 
 
 __all__ = ["VehicleClock"]
+
+
+@dataclass
+class SequenceLoss:
+    """The share of the vehicle's frames lost on the way, from MAVLink's sequence numbers (one 8-bit counter
+    per sender and link, advanced by every frame it sends): over the last LOSS_WINDOW s, 1 − received / sent,
+    with sent = how far the newest sequence number advanced.  A frame behind the newest (reordered) counts as
+    received; a repeat of the newest (a duplicate) does not count.  Delay and jitter are the clock's to measure;
+    loss is invisible to it, as a lost sample simply never comes."""
+    _head: int | None = None                               # newest sequence number, unwrapped
+    _events: deque = field(default_factory=deque)          # (wall, advance, received)
+    _sent: int = 0
+    _got: int = 0
+
+    def reset(self) -> None:
+        self._head = None
+        self._events.clear()
+        self._sent = self._got = 0
+
+    def observe(self, seq: int, wall: float) -> None:
+        if self._head is None:
+            self._head, adv = seq, 1
+        else:
+            d = (seq - self._head) % 256
+            if d == 0:
+                return
+            adv = d if d < 128 else 0
+            self._head += adv
+        ev = self._events
+        ev.append((wall, adv, 1))
+        self._sent += adv
+        self._got += 1
+        while wall - ev[0][0] > LOSS_WINDOW:
+            _, a, g = ev.popleft()
+            self._sent -= a
+            self._got -= g
+
+    def share(self) -> float:
+        """Lost share of the frames over the window (0 before LOSS_MIN_FRAMES)."""
+        if self._sent < LOSS_MIN_FRAMES:
+            return 0.0
+        return max(0.0, 1.0 - self._got / self._sent)

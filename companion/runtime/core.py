@@ -46,7 +46,7 @@ from ..law.nominal import RateCommand, nominal_command
 from ..law.safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certify, estimation_margins
 from ..law.state import Model, VehicleState
 from ..law.thrust import thrust_command, thrust_force
-from .clock import VehicleClock
+from .clock import SequenceLoss, VehicleClock
 from .policy import (BYPASS_SETPOINTS, COMMANDER, GCS, REFUSE, Verdict, VehicleView, command_verdict, message_verdict,
                      mode_verdict)
 
@@ -101,8 +101,8 @@ MAX_LEAD = 0.1
 ACT_SIGMA = 5e-4
 # The round trip to the vehicle (MAVLink TIMESYNC, asked this often in real time): with the uplink's delays it
 # gives when a command acts, and how uncertain that is (runtime/clock.py act_lead, act_jitter).
-TIMESYNC_PERIOD = 0.1
-TIMESYNC_KEEP = 2.0          # s an unanswered request is remembered
+TIMESYNC_PERIOD = 0.05      # 20 Hz: 60 round trips in the clock's 3 s window, enough to see the uplink's loss
+TIMESYNC_KEEP = 0.5          # s an unanswered request waits before it counts as lost
 # Timing it cannot cover: when telemetry arrives late by more than DELAY_HOLD (95th percentile over 1 s of
 # each sample's delay beyond the smallest, runtime/clock.py), the estimate is several ticks old and the
 # commander's nominal was made on older data still: the companion brakes to a hold through the barriers
@@ -110,6 +110,19 @@ TIMESYNC_KEEP = 2.0          # s an unanswered request is remembered
 DELAY_HOLD = 0.04
 TIMING_RESUME = 2.0
 DELAY_RESUME = 0.8 * DELAY_HOLD
+# Loss (MAVLink sequence gaps of the autopilot's frames, runtime/clock.py SequenceLoss; our own frames' from the
+# TIMESYNC round trips, uplink_loss) is said above LOSS_WARN and again when back below half of it.  Up to a point
+# it needs no hold: fewer samples grow the estimate's covariance and lost commands its input uncertainty
+# (act_sigma), so the margins widen by themselves (netsim, 100 Hz, 10 % lost both ways: −0.5 … −4.4 mm) ...
+LOSS_WARN = 0.05
+LOSS_CHECK = 1.0             # s between looks at the loss
+# ... but beyond LOSS_HOLD the input the estimator assumes is too often not the one acting (netsim, 100 Hz, 30 %
+# lost both ways: up to +44 mm outside the lateral set), so the companion brakes to a hold, as for late telemetry.
+LOSS_HOLD = 0.2
+LOSS_RESUME = 0.75 * LOSS_HOLD
+# The uplink's share comes from 100 round trips (5 s at 20 Hz): ±4.4 % (1 σ) at 10 % lost both ways, so it
+# holds only this much higher, for a 10 % link not to brake by chance.
+LOSS_UP_SLACK = 0.05
 
 
 def _int_bytes(v: float) -> float:
@@ -184,6 +197,9 @@ class CompanionCore:
         self.noise_scale = noise_scale
         self.estimator = self._new_estimator()
         self.clock = VehicleClock()
+        self.loss = SequenceLoss()
+        self._loss_said = False
+        self._next_loss_check = 0.0
         # One decision per wake-up (the shell sets defer and calls decide() once it has drained every
         # link): each telemetry sample feeds the estimator, then one certify on the newest estimate with
         # the newest nominal.  Without defer (tests driving the core) each input is answered at once.
@@ -328,6 +344,8 @@ class CompanionCore:
             self.counters.foreign_system += 1
             return self._say(mavlink.MAV_SEVERITY_WARNING, f"dropped {mtype} from system {src} on the vehicle link: "
                              f"bound to system {self.system_id}", key="foreign", now=now)
+        if comp == COMP_AUTOPILOT and self.bound:
+            self.loss.observe(msg.get_seq(), now)
         if mtype == "TIMESYNC" and msg.tc1 != 0 and msg.ts1 in self._timesync_sent:
             self.clock.round_trip(now, now - self._timesync_sent.pop(msg.ts1))
             return bind                      # the answer to our own request: not the ground's
@@ -357,34 +375,42 @@ class CompanionCore:
         if mtype == "PARAM_VALUE" and self.dialect == "ardupilot" and param_id(msg) == "ATC_ANGLE_BOOST":
             self._angle_boost = bool(int(msg.param_value))
             return out
-        if mtype in ("ATTITUDE", "LOCAL_POSITION_NED"):
-            t = msg.time_boot_ms / 1000.0
-            if self._newest_stamp is not None and t < self._newest_stamp - REBOOT_BACKSTEP:
-                out += self._on_time_reset(t)
-            self._newest_stamp = t if self._newest_stamp is None else max(self._newest_stamp, t)
-            self.clock.observe(t, now)       # at receipt: the link's timing, late (reordered) samples too
+        if mtype not in ("ATTITUDE", "LOCAL_POSITION_NED"):
+            return out
+        t = msg.time_boot_ms / 1000.0
+        before = self._newest_stamp
+        if before is not None and t < before - REBOOT_BACKSTEP:
+            out += self._on_time_reset(t)
+            before = None
+        self._newest_stamp = t if before is None else max(before, t)
+        self.clock.observe(t, now)           # at receipt: the link's timing, late (reordered) samples too
         if mtype == "ATTITUDE":
-            t = msg.time_boot_ms / 1000.0
-            if self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
-                                              (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
-                self._last_tlm_wall = now
-                if t < self._newest_stamp:
-                    return out              # a late sample: fused (estimator OOSM), not a new tick
-                self._att_t = t
-                if self._pos_t != t:
-                    self._unpaired += 1
-                if self._pos_t == t or self._unpaired > 3:
-                    out += self._on_tick(t, now)
-        elif mtype == "LOCAL_POSITION_NED":
-            t = msg.time_boot_ms / 1000.0
-            if self.estimator.update_position(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)):
-                self._last_tlm_wall = now
-                if t < self._newest_stamp:
-                    return out
-                self._pos_t = t
-                if self._att_t == t:
-                    self._unpaired = 0
-                    out += self._on_tick(t, now)
+            fused = self.estimator.update_attitude(t, (msg.roll, msg.pitch, msg.yaw),
+                                                   (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+        else:
+            fused = self.estimator.update_position(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz))
+        if not fused:
+            return out
+        self._last_tlm_wall = now
+        if t < self._newest_stamp:
+            return out                       # a late sample: fused (estimator OOSM), not a new tick
+        if mtype == "ATTITUDE":
+            self._att_t = t
+            if self._pos_t != t:
+                self._unpaired += 1
+            tick = self._pos_t == t or self._unpaired > 3
+        else:
+            self._pos_t = t
+            tick = self._att_t == t
+            if tick:
+                self._unpaired = 0
+        # A tick normally waits for the stamp's pair.  In real time a pair that never completed (a lost or
+        # reordered half: 10 % loss and 20 ms jitter left 2 of 3 stamps unpaired) is not waited for: a sample
+        # at a newer stamp ticks on what has been fused, as the telemetry will not get fresher by waiting.
+        lost_pair = (self.cfg.lockstep_wait <= 0 and before is not None and t > before
+                     and (self._last_tick_t is None or before > self._last_tick_t))
+        if tick or lost_pair:
+            out += self._on_tick(t, now)
         return out
 
     def _on_vehicle_mode(self, hb) -> None:
@@ -405,6 +431,7 @@ class CompanionCore:
         old = self._newest_stamp
         self.estimator = self._new_estimator()
         self.clock.reset()
+        self.loss.reset()
         self._newest_stamp = t
         self._att_t = self._pos_t = self._last_tick_t = None
         self._pending_tick = None
@@ -487,8 +514,11 @@ class CompanionCore:
         if not self.estimator.ready:
             return []
         if t == self._last_tick_t:
-            # The same tick again (a lockstep plant re-sends it when our answer was lost).
-            return list(self._last_answer) if self._pending_tick is None else []
+            # The same tick again: a lockstep plant re-sends it when our answer was lost; in real time the
+            # other half of a pair that already ticked (one command per telemetry tick).
+            if self.cfg.lockstep_wait <= 0 or self._pending_tick is not None:
+                return []
+            return list(self._last_answer)
         if self._last_tick_t is not None and 0.0 < t - self._last_tick_t < 0.1:
             # The hold of each command is the telemetry period: the median of the last 16 (vehicle time).
             gaps = self._tick_gaps
@@ -552,7 +582,11 @@ class CompanionCore:
             return []                        # too few ticks to keep the promise: the vehicle's failsafe holds
         t_act = self.act_time(now)
         if self.cfg.lockstep_wait <= 0:
-            self.estimator.act_sigma = math.hypot(ACT_SIGMA, self.clock.act_jitter())
+            # A lost command leaves the one before acting a period longer: the switch is late by the hold
+            # with the uplink's loss p, E[δt²] = p·T² (measured, netsim, 100 Hz, 10 % of the commands lost:
+            # +15 mm outside the lateral set as exact switches; +3 mm with this).
+            late = math.sqrt(self.uplink_loss()) * self.filter.hold
+            self.estimator.act_sigma = math.hypot(ACT_SIGMA, self.clock.act_jitter(), late)
         state = self.estimator.state_at(t_act)
         res = self.filter.on_state(state)
         if res is None:                      # nominal stale: the commander is silent
@@ -566,27 +600,33 @@ class CompanionCore:
         return out + self._send_safe(*res, state.t, now)
 
     def _watch_timing(self, now: float) -> list[Out]:
+        """The braking hold for a link worse than the loop covers: telemetry late (DELAY_HOLD) or lost
+        (LOSS_HOLD, either way); resumed once both stay below their resume levels for TIMING_RESUME s."""
         if self.cfg.lockstep_wait > 0:
             return []
-        p95 = self.clock.delay_p95()
+        p95, down, up = self.clock.delay_p95(), self.loss.share(), self.uplink_loss()
+        why = None
         if p95 > DELAY_HOLD:
+            why = f"telemetry late: delay p95 {p95 * 1000:.0f} ms > {DELAY_HOLD * 1000:.0f} ms"
+        elif down > LOSS_HOLD or up > LOSS_HOLD + LOSS_UP_SLACK:
+            why = f"link loss {down:.0%} from the vehicle, {up:.0%} to it > {LOSS_HOLD:.0%}"
+        if why is not None:
             self._timing_ok_since = None
             if self.hold != "timing":
                 self.hold = "timing"
                 self._hold_ref = None
                 self.counters.timing_holds += 1
-                return self._say(mavlink.MAV_SEVERITY_CRITICAL, f"telemetry late: delay p95 {p95 * 1000:.0f} ms > "
-                                 f"{DELAY_HOLD * 1000:.0f} ms, more than the loop covers: braking hold")
+                return self._say(mavlink.MAV_SEVERITY_CRITICAL, why + ", more than the loop covers: braking hold")
             return []
         if self.hold == "timing":
-            if p95 > DELAY_RESUME:
+            if p95 > DELAY_RESUME or down > LOSS_RESUME or up > LOSS_RESUME + LOSS_UP_SLACK:
                 self._timing_ok_since = None
             elif self._timing_ok_since is None:
                 self._timing_ok_since = now
             elif now - self._timing_ok_since >= TIMING_RESUME:
                 self.hold = None
-                return self._say(mavlink.MAV_SEVERITY_NOTICE,
-                                 f"telemetry timing back (delay p95 {p95 * 1000:.0f} ms): resuming")
+                return self._say(mavlink.MAV_SEVERITY_NOTICE, f"link back (delay p95 {p95 * 1000:.0f} ms, loss "
+                                 f"{down:.0%} / {up:.0%}): resuming")
         return []
 
     def _commander_hold(self, state: VehicleState, now: float, why: str = "commander") -> list[Out]:
@@ -873,9 +913,34 @@ class CompanionCore:
             out += self._say(mavlink.MAV_SEVERITY_NOTICE, f"telemetry back at {rate:.0f} Hz: commanding")
         return out
 
+    def uplink_loss(self) -> float:
+        """The share of our frames lost on the way to the vehicle: the TIMESYNC round trips lost, less what the
+        vehicle's own frames lose on the way back (sequence gaps); 0 until 20 round trips are resolved."""
+        rt = self.clock.round_trip_loss()
+        if rt is None:
+            return 0.0
+        down = min(self.loss.share(), 0.99)
+        return min(1.0, max(0.0, 1.0 - (1.0 - rt) / (1.0 - down)))
+
+    def _watch_loss(self, now: float) -> list[Out]:
+        """Say when the vehicle's frames go missing on the link (LOSS_WARN), and when they stop."""
+        if now < self._next_loss_check:
+            return []
+        self._next_loss_check = now + LOSS_CHECK
+        down, up = self.loss.share(), self.uplink_loss()
+        if max(down, up) > LOSS_WARN and not self._loss_said:
+            self._loss_said = True
+            return self._say(mavlink.MAV_SEVERITY_WARNING,
+                             f"link loss {down:.0%} from the vehicle (sequence gaps), {up:.0%} to it (TIMESYNC); "
+                             f"delay p95 {self.clock.delay_p95() * 1000:.0f} ms: margins widen with the estimate")
+        if max(down, up) < LOSS_WARN / 2 and self._loss_said:
+            self._loss_said = False
+            return self._say(mavlink.MAV_SEVERITY_NOTICE, f"link loss back to {down:.0%} / {up:.0%}")
+        return []
+
     def tick(self, now: float) -> list[Out]:
         """Call often (every loop turn): heartbeats, barrier values, lockstep deadline, telemetry failsafe."""
-        out: list[Out] = self._watch_rate(now) if self.engaged else []
+        out: list[Out] = self._watch_rate(now) + self._watch_loss(now) if self.engaged else []
         if self._last_ftp is not None and now - self._last_ftp > FTP_QUIET:
             self._last_ftp = None            # a MAVLink FTP exchange (a GCS's parameter download) has ended
             if self._vehicle_param_count is not None:
@@ -898,6 +963,7 @@ class CompanionCore:
             sent = self._timesync_sent
             for ts1 in [k for k, w in sent.items() if now - w > TIMESYNC_KEEP]:
                 del sent[ts1]
+                self.clock.round_trip_lost(now)
             ts1 = max(int(now * 1e9), max(sent, default=0) + 1)
             sent[ts1] = now
             out.append(Out(VEHICLE, msg=mavlink.MAVLink_timesync_message(0, ts1)))
