@@ -345,7 +345,8 @@ class Node:
         if t == "TIMESYNC":
             # As PX4 and ArduPilot: a request (tc1 0) is answered at once with our clock, its ts1 echoed.
             if msg.tc1 == 0:
-                self.send(mavlink.MAVLink_timesync_message(int(self.v.time_ms) * 1_000_000, msg.ts1))
+                # (tc1 0 would read as a request: at the held start the clock is still 0)
+                self.send(mavlink.MAVLink_timesync_message(max(1, int(self.v.time_ms) * 1_000_000), msg.ts1))
             return None
         if t == "SET_MODE":
             if msg.target_system in (0, SYSTEM_ID):

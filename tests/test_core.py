@@ -250,3 +250,50 @@ def test_unanswered_timesync_requests_are_the_uplink_loss_and_a_silent_vehicle_i
             assert core.uplink_loss() == 0.0
         else:
             assert abs(core.uplink_loss() - 0.25) < 0.03, core.uplink_loss()
+
+
+def test_an_ardupilot_rate_lowered_before_take_off_is_seen_against_what_was_asked_at_any_speed_up():
+    """MAVProxy lowered ArduCopter's streams to 4 Hz before the companion had seen 100 Hz (measured beside SITL:
+    the best rate seen was 4 Hz, nothing looked low, three crashes).  The reference is what the companion asked,
+    100 Hz of vehicle time: at ×5 (stamps 5× faster than the wall) 4 ticks a second is low, the re-request is
+    for 10,000 µs of vehicle time (the wall's 1,980 µs was refused by ArduCopter as too fast)."""
+    from companion.runtime.core import VEHICLE
+    core = CompanionCore(PROFILE, BarrierSet(PROFILE, ()), CoreConfig(set_guid_options=True))
+    feed(core, mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                 129, 4, 4, 3), 0.0)
+    now, ms, out = 0.0, 1000, []
+    for k in range(200):                          # 0.4 s wall at 500 Hz wall = 100 Hz vehicle at ×5 ...
+        now += 0.002
+        ms += 10
+        out += tick(core, ms, 0.0, now) + core.tick(now)
+    for k in range(12):                           # ... then 4 Hz wall
+        now += 0.25
+        ms += 1250
+        out += tick(core, ms, 0.0, now) + core.tick(now)
+    said = texts(out)
+    assert abs(core.clock.rate - 5.0) < 0.5, core.clock.rate
+    assert any("telemetry at" in t and "asked 500 Hz" in t for t in said), said
+    asks = [o.msg for o in out if o.to == VEHICLE and o.msg is not None and o.msg.get_type() == "COMMAND_LONG"
+            and o.msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and o.msg.param1 in (30, 32)]
+    again = asks[-2:]                             # the re-requests (the first asks, at the HEARTBEAT, are 1e4 too)
+    assert len(asks) >= 4 and all(abs(m.param2 - 1e4) < 1e3 for m in again), [m.param2 for m in asks]
+    assert any("not commanding below 20 Hz" in t for t in said), said
+
+
+def test_a_tick_after_a_long_gap_is_not_flown_on():
+    """A command is sized for one telemetry period; after a 120 ms gap (a SITL stall, a stream someone lowered)
+    the next tick's command would act until the next gap.  That tick is not answered (and said); the next tick
+    at the usual period is."""
+    core = _engaged_core(defer=False)
+    now, ms = 0.0, 1000
+    for k in range(300):
+        now += 0.004
+        ms += 4
+        tick(core, ms, 0.0, now)
+        nominal(core, ms, now + 0.0005)
+    assert safe_cmds(tick(core, ms + 4, 0.0, now + 0.004)), "the loop was not commanding before the gap"
+    now, ms = now + 0.124, ms + 124
+    out = tick(core, ms, 0.0, now) + nominal(core, ms, now + 0.0005)
+    assert not safe_cmds(out) and any("telemetry gap 120 ms" in t for t in texts(out)), texts(out)
+    out = tick(core, ms + 4, 0.0, now + 0.004) + nominal(core, ms + 4, now + 0.0045)
+    assert safe_cmds(out) and core.counters.gap_skips >= 1

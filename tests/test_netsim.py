@@ -65,3 +65,14 @@ def test_a_link_worse_than_the_loop_covers_brakes_to_a_hold_and_stays_inside(fau
     why = "link loss" if "loss" in faults else "telemetry late"
     assert any(why in n and "braking hold" in n for n in r.notes), r.notes
     assert excess(r, "lateral_position") < 0.0, r.figures
+
+
+def test_a_clean_link_reads_as_clean_from_the_held_start_on():
+    """The plant answered TIMESYNC with its clock, which is 0 while an airborne start is held: a tc1 of 0 reads
+    as a request, so every round trip until the first setpoint counted as lost.  Real time, that was 50 % of the
+    uplink "lost", a braking hold one second into the robust law's dive, and the vehicle on the ground 4 m
+    outside the altitude set.  A clean link must say nothing about loss."""
+    from test_robust_law import DIVE
+    r = netsim.fly(DIVE)
+    assert not any("link loss" in n or "braking hold" in n for n in r.notes), r.notes
+    assert excess(r, "altitude_position") <= TOL, r.figures

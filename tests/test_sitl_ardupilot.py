@@ -45,9 +45,10 @@ LIMIT = 3.0            # m, lateral position barrier (x and y)
 TOL = 0.15             # m
 TILT_TOL = 0.05        # rad over the tilt barrier on SIM_STATE's attitude (not measured yet: the EKF attitude the
                        # companion holds it on is within ~0.01 rad of the simulator's in a SITL hover)
-# Real time ×2: at ×5 a loaded 2-core machine starved the Python processes (the pilot fell 0.1 s wall
-# behind = 0.5 s of vehicle time, the companion's commander timeout) in 2 of 5 runs.
-SPEEDUP = "5"
+# ARDUPILOT_SITL_SPEEDUP (default 5; the issue asks ×1, ×2 and ×5).  At ×5 a loaded 2-core machine (load 4-5)
+# starved the Python processes (the pilot fell 0.1 s wall behind = 0.5 s of vehicle time, the companion's
+# commander timeout) in 2 of 5 runs; at load 1.6 it passed.
+SPEEDUP = os.environ.get("ARDUPILOT_SITL_SPEEDUP", "5")
 EARTH_R = 6378137.0
 
 SCENARIO = """
@@ -108,7 +109,10 @@ def stack(tmp_path):
     comp = [sys.executable, "-m", "companion", "run", "--vehicle", f"udpin:127.0.0.1:{pv}",
             "--commander", f"udpout:127.0.0.1:{pc}", "--gcs", f"udpout:127.0.0.1:{pg}",
             "--scenario", str(tmp_path / "scenario.toml"), "--profile", "arducopter-sitl",
-            "--noise-scale", "0", "--tlog", str(tmp_path / "flight.tlog")]
+            "--noise-scale", "0", "--tlog", str(tmp_path / "flight.tlog"),
+            # The commander may not write the vehicle's parameters (runtime/policy.py), so `fly` cannot set
+            # GUID_OPTIONS bit 3 itself and copter.parm lacks it: the companion sets it, and says so.
+            "--set-guid-options"]
     try:
         with ProcGroup(tmp_path, merged=True) as procs:      # NAME.log each; SIGTERM, SIGKILL after 10 s
             procs.start("companion", comp)

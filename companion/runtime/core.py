@@ -88,7 +88,13 @@ FAILSAFE_TRIES = 10
 PARAM_LIST_GAP = 0.5         # s: PARAM_REQUEST_LISTs closer than this are answered once
 RATE_WINDOW = 1.0            # s of wall time the rate is counted over
 RATE_LOW_SHARE = 0.5
+RATE_BACK_SHARE = 0.75       # back only above this share of the reference (at half it flapped 5 times in 0.3 s)
 RATE_MIN_HZ = 20.0
+# The reference is what the companion asked an ArduPilot vehicle for (ARDUPILOT_STREAM_HZ of vehicle time, × the
+# clock's rate for a SITL's speed-up), else the best rate seen: MAVProxy lowering every stream before take-off
+# made the best rate 4 Hz, so nothing looked low.  And a 1 s window is slow: a gap between two ticks longer than
+# TICK_GAP_MAX of wall time is not flown on at all (a command sized for 10 ms acted for 0.25 s, and crashed).
+TICK_GAP_MAX = 1.0 / RATE_MIN_HZ
 RATE_ASK_PERIOD = 1.0        # s between re-requests while the rate is low
 REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
 # Real time: a command is certified on the estimate predicted to the vehicle time it will act at
@@ -161,6 +167,7 @@ class CoreCounters:
     param_lists_ignored: int = 0  # PARAM_REQUEST_LISTs within PARAM_LIST_GAP of the last answered one
     time_resets: int = 0         # the vehicle's clock went back (a reboot): estimator restarted
     timing_holds: int = 0        # episodes of telemetry later than the loop covers (braking hold)
+    gap_skips: int = 0           # ticks not answered: too long after the one before (TICK_GAP_MAX)
     foreign_system: int = 0      # vehicle-link messages from a system other than the bound vehicle
     refused: dict = field(default_factory=dict)   # policy refusals by what was refused ("MAV_CMD_DO_REPOSITION")
 
@@ -580,6 +587,13 @@ class CompanionCore:
             return []
         if self.rate_low is not None and self.rate_low < RATE_MIN_HZ:
             return []                        # too few ticks to keep the promise: the vehicle's failsafe holds
+        w = self._tick_walls
+        if self.cfg.lockstep_wait <= 0 and len(w) >= 2:
+            gap = w[-1] - w[-2]                        # the gap before the newest tick: the period it implies
+            if gap > TICK_GAP_MAX:
+                self.counters.gap_skips += 1
+                return self._say(mavlink.MAV_SEVERITY_WARNING, f"telemetry gap {gap * 1000:.0f} ms > "
+                                 f"{TICK_GAP_MAX * 1000:.0f} ms: not flying on it", key="gap", now=now)
         t_act = self.act_time(now)
         if self.cfg.lockstep_wait <= 0:
             # A lost command leaves the one before acting a period longer: the switch is late by the hold
@@ -893,16 +907,21 @@ class CompanionCore:
             return []                        # (lockstep: the rate is the pilot's pace, not the vehicle's)
         rate = len(w) / RATE_WINDOW
         self._best_rate = max(self._best_rate, rate)
+        asked = ARDUPILOT_STREAM_HZ * self.clock.rate if self.dialect == "ardupilot" else 0.0
+        ref = max(self._best_rate, asked)
         out = []
-        low = self._best_rate >= 2 * RATE_MIN_HZ and rate < RATE_LOW_SHARE * self._best_rate
+        low = ref >= 2 * RATE_MIN_HZ and (rate < RATE_LOW_SHARE * ref
+                                          or (self.rate_low is not None and rate < RATE_BACK_SHARE * ref))
         if low and now >= self._next_rate_ask:
             self._next_rate_ask = now + RATE_ASK_PERIOD
             if self.rate_low is None:
                 out += self._say(mavlink.MAV_SEVERITY_WARNING,
-                                 f"telemetry at {rate:.0f} Hz, was {self._best_rate:.0f} Hz: asking the vehicle again")
+                                 f"telemetry at {rate:.0f} Hz, {'asked' if asked >= self._best_rate else 'was'} "
+                                 f"{ref:.0f} Hz: asking the vehicle again")
+            # The interval is in the vehicle's time: at a SITL's ×5 the wall rate's 1980 µs was refused ("too fast").
             out += [Out(VEHICLE, msg=mavlink.MAVLink_command_long_message(
                 self.system_id, COMP_AUTOPILOT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid),
-                1e6 / self._best_rate, 0, 0, 0, 0, 0)) for mid in (30, 32)]   # ATTITUDE, LOCAL_POSITION_NED
+                1e6 * self.clock.rate / ref, 0, 0, 0, 0, 0)) for mid in (30, 32)]   # ATTITUDE, LOCAL_POSITION_NED
         if low:
             if rate < RATE_MIN_HZ and (self.rate_low is None or self.rate_low >= RATE_MIN_HZ):
                 out += self._say(mavlink.MAV_SEVERITY_CRITICAL, f"telemetry at {rate:.0f} Hz: not commanding below "
@@ -940,7 +959,9 @@ class CompanionCore:
 
     def tick(self, now: float) -> list[Out]:
         """Call often (every loop turn): heartbeats, barrier values, lockstep deadline, telemetry failsafe."""
-        out: list[Out] = self._watch_rate(now) + self._watch_loss(now) if self.engaged else []
+        out: list[Out] = self._watch_rate(now) if self.bound else []
+        if self.engaged:
+            out += self._watch_loss(now)
         if self._last_ftp is not None and now - self._last_ftp > FTP_QUIET:
             self._last_ftp = None            # a MAVLink FTP exchange (a GCS's parameter download) has ended
             if self._vehicle_param_count is not None:

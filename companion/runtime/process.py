@@ -47,6 +47,11 @@ REPORT_PERIOD = 5.0
 # most GROUND_BATCH datagrams (the rest wait for the next turn, or the kernel drops them).  Draining a
 # 50,000-datagram flood on a ground socket in one turn stalled the loop 857 ms: a false "telemetry silent".
 GROUND_BATCH = 64
+# The vehicle link too is read at most VEHICLE_BATCH datagrams a turn (the rest on the next, at once): a companion
+# behind a ×5 SITL on a loaded machine drained whole seconds of telemetry per turn and so decided 1-5 times a
+# second (measured beside ArduCopter: 19 safe commands for 1,211 nominals), and the turn's own length read as
+# "telemetry silent".
+VEHICLE_BATCH = 256
 BAD_INPUT_KINDS = ("bad_data", "truncated", "unknown", "foreign", "bad_signature", "replayed", "unsigned")
 
 
@@ -129,7 +134,7 @@ class CompanionProcess:
         wait_any(links, timeout)
         now = time.monotonic()
         tlog = self.tlog
-        for r in self.vehicle.recv():
+        for r in self.vehicle.recv(VEHICLE_BATCH):
             if tlog:
                 tlog.write(r.raw)
             self.dispatch(self._guarded(self.core.from_vehicle, r, now))
