@@ -297,3 +297,29 @@ def test_a_tick_after_a_long_gap_is_not_flown_on():
     assert not safe_cmds(out) and any("telemetry gap 120 ms" in t for t in texts(out)), texts(out)
     out = tick(core, ms + 4, 0.0, now + 0.004) + nominal(core, ms + 4, now + 0.0045)
     assert safe_cmds(out) and core.counters.gap_skips >= 1
+
+
+def test_when_nothing_of_ours_acts_for_the_vehicles_timeout_the_estimator_takes_the_input_as_unknown():
+    """Once no command has gone out for longer than the offboard-loss timeout the companion set (0.2 s), the
+    autopilot flies its own failsafe: the estimator must not go on predicting with our last rates (beside
+    ArduCopter at ×5 that estimate, after 0.7 s of 4 Hz telemetry, crashed the flight when commanding resumed)."""
+    core = _engaged_core(defer=False)
+    now, ms = 0.0, 1000
+    for k in range(300):
+        now += 0.004
+        ms += 4
+        tick(core, ms, 0.0, now)
+        nominal(core, ms, now + 0.0005, q=0.5)
+    assert core.estimator.input_known
+    for k in range(3):                            # 4 Hz: ticks after a 250 ms gap are not flown on
+        now += 0.25
+        ms += 250
+        tick(core, ms, 0.0, now)
+        nominal(core, ms, now + 0.0005, q=0.5)
+    assert not core.estimator.input_known
+    for k in range(3):                            # the rate is back: commands act again
+        now += 0.004
+        ms += 4
+        tick(core, ms, 0.0, now)
+        nominal(core, ms, now + 0.0005, q=0.5)
+    assert core.estimator.input_known

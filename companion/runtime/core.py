@@ -264,6 +264,7 @@ class CompanionCore:
         self.notes: list[str] = []            # every STATUSTEXT said, whole, for the shell's log; drained by it
         self._next_blind = 0.0
         self._last_answer: list[Out] = []
+        self._last_cmd_t: float | None = None   # vehicle time of our newest safe command
         self.last_record: FilterRecord | None = None
         self.new_records: list[tuple] = []   # (record, hold, state) for the shell to log; drained by it
 
@@ -440,7 +441,7 @@ class CompanionCore:
         self.clock.reset()
         self.loss.reset()
         self._newest_stamp = t
-        self._att_t = self._pos_t = self._last_tick_t = None
+        self._att_t = self._pos_t = self._last_tick_t = self._last_cmd_t = None
         self._pending_tick = None
         self.counters.time_resets += 1
         return self._say(mavlink.MAV_SEVERITY_WARNING,
@@ -544,6 +545,12 @@ class CompanionCore:
             self._rate_since, self.rate_low = now, None
             self.hold = None
             out += self._say(mavlink.MAV_SEVERITY_NOTICE, "telemetry back: resuming")
+        if (self.following and self.estimator.input_known and self._last_cmd_t is not None
+                and t - self._last_cmd_t > VEHICLE_LOSS_S):
+            # Nothing of ours for longer than the vehicle's offboard-loss timeout (set at start-up): it flies its
+            # own failsafe now, not our last command (measured beside ArduCopter ×5: after 0.7 s wall of 4 Hz
+            # telemetry the estimate still assumed the last rates, and the flight crashed on resuming).
+            self.estimator.input_unknown()
         state = self.estimator.state()
         self.filter.observe(state)
         self.filter.margins = estimation_margins(*self.estimator.std(), self.cfg.est_k, state.dist_std)
@@ -674,6 +681,7 @@ class CompanionCore:
         thrust = thrust_command(safe.F, R33, self.profile, self.angle_boost)
         sp = AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=int(round(t * 1000)),
                                          target_system=self.system_id, target_component=COMP_AUTOPILOT)
+        self._last_cmd_t = t
         if self.following:
             self.estimator.command_sent(thrust_force(thrust, R33, self.profile, self.angle_boost),
                                         (safe.p, safe.q, safe.r), t)
