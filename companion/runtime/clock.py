@@ -28,7 +28,7 @@ The minimum filter folds the uplink's smallest delay into the offset, so ``vehic
 vehicle's time now *less* that delay, and a command sent now acts one downlink delay after now.  Neither
 is visible in the telemetry alone: with a constant 5 ms each way (the fault proxy) the predicted act time
 was 10 ms early, and with 20 ms of jitter about 20 ms early.  The round trip is measured with MAVLink's
-TIMESYNC (the companion asks at 10 Hz, PX4, ArduPilot and the plant answer; ``round_trip``), and
+TIMESYNC (the companion asks at 20 Hz, PX4, ArduPilot and the plant answer; ``round_trip``), and
 
     act lead = E[round trip] − E[uplink delay beyond its smallest]     (= uplink smallest + E[downlink])
 
