@@ -82,6 +82,16 @@ def nominal(core, ms, now, q=0.0):
     return out
 
 
+def commanded(core, now, ms, n, period, q=0.0):
+    """n telemetry ticks ``period`` apart (wall and vehicle), each followed by a nominal: (now, ms) after."""
+    for _ in range(n):
+        now += period
+        ms += int(round(period * 1000))
+        tick(core, ms, 0.0, now)
+        nominal(core, ms, now + 0.0005, q=q)
+    return now, ms
+
+
 def safe_cmds(outs):
     return [o.msg for o in outs if o.to == "vehicle" and o.msg is not None and o.msg.get_type() == "SET_ATTITUDE_TARGET"]
 
@@ -285,12 +295,7 @@ def test_a_tick_after_a_long_gap_is_not_flown_on():
     the next tick's command would act until the next gap.  That tick is not answered (and said); the next tick
     at the usual period is."""
     core = _engaged_core(defer=False)
-    now, ms = 0.0, 1000
-    for k in range(300):
-        now += 0.004
-        ms += 4
-        tick(core, ms, 0.0, now)
-        nominal(core, ms, now + 0.0005)
+    now, ms = commanded(core, 0.0, 1000, 300, 0.004)
     assert safe_cmds(tick(core, ms + 4, 0.0, now + 0.004)), "the loop was not commanding before the gap"
     now, ms = now + 0.124, ms + 124
     out = tick(core, ms, 0.0, now) + nominal(core, ms, now + 0.0005)
@@ -304,22 +309,9 @@ def test_when_nothing_of_ours_acts_for_the_vehicles_timeout_the_estimator_takes_
     autopilot flies its own failsafe: the estimator must not go on predicting with our last rates (beside
     ArduCopter at ×5 that estimate, after 0.7 s of 4 Hz telemetry, crashed the flight when commanding resumed)."""
     core = _engaged_core(defer=False)
-    now, ms = 0.0, 1000
-    for k in range(300):
-        now += 0.004
-        ms += 4
-        tick(core, ms, 0.0, now)
-        nominal(core, ms, now + 0.0005, q=0.5)
+    now, ms = commanded(core, 0.0, 1000, 300, 0.004, q=0.5)
     assert core.estimator.input_known
-    for k in range(3):                            # 4 Hz: ticks after a 250 ms gap are not flown on
-        now += 0.25
-        ms += 250
-        tick(core, ms, 0.0, now)
-        nominal(core, ms, now + 0.0005, q=0.5)
+    now, ms = commanded(core, now, ms, 3, 0.25, q=0.5)     # 4 Hz: ticks after a 250 ms gap are not flown on
     assert not core.estimator.input_known
-    for k in range(3):                            # the rate is back: commands act again
-        now += 0.004
-        ms += 4
-        tick(core, ms, 0.0, now)
-        nominal(core, ms, now + 0.0005, q=0.5)
+    commanded(core, now, ms, 3, 0.004, q=0.5)               # the rate is back: commands act again
     assert core.estimator.input_known
