@@ -109,14 +109,15 @@ def cmd_run(args) -> int:
         raise ValueError(f"run: --no-barriers, but {given} enables barriers ({kinds}): drop one or the other")
     gcs = args.gcs if args.gcs is not None else [process.DEFAULT_GCS]
     gcs = [g for g in gcs if g != "none"]
-    print(process.banner(core, args.vehicle, args.commander, gcs), flush=True)
     proc = process.CompanionProcess(core, args.vehicle, args.commander, gcs,
                                     log=(lambda *a, **k: None) if args.quiet else print, tlog=args.tlog,
                                     records=args.records, signing_key=key,
                                     require_signed_commander=args.require_signed_commander,
                                     require_signed_vehicle=args.require_signed_vehicle)
-    # SIGTERM and SIGINT stop the loop cleanly: counters said, tlog flushed.
+    # SIGTERM and SIGINT stop the loop cleanly: counters said, tlog flushed.  Installed before the banner, whose
+    # last line tells a supervisor (and the tests) that we run: a SIGTERM right after it killed us (-15 in CI).
     stopped_by = stop_on_signals(proc)
+    print(process.banner(core, args.vehicle, args.commander, gcs), flush=True)
     proc.run()
     return 130 if signal.SIGINT in stopped_by else 0
 
