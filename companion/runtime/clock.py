@@ -65,6 +65,7 @@ class VehicleClock:
     _rtts: list = field(default_factory=list)           # [(wall, round trip s)] over RTT_WINDOW
     _rtt_stats: tuple | None = None                     # (count, median, variance): a cache
     _rt_outcomes: deque = field(default_factory=deque)  # (wall, answered) of each TIMESYNC request resolved
+    _rt_lost: int = 0                                   # how many of those went unanswered (a running count)
 
     def reset(self) -> None:
         """The vehicle's clock restarted (a reboot): forget everything."""
@@ -72,6 +73,7 @@ class VehicleClock:
         self._delays.clear()
         self._rtts.clear()
         self._rt_outcomes.clear()
+        self._rt_lost = 0
         self._p95 = self._rtt_stats = None
         self._offset = self.newest = None
         self.rate = 1.0
@@ -142,17 +144,17 @@ class VehicleClock:
     def _resolved(self, wall: float, answered: bool) -> None:
         o = self._rt_outcomes
         o.append((wall, answered))
+        self._rt_lost += not answered
         while wall - o[0][0] > RT_LOSS_WINDOW:
-            o.popleft()
+            self._rt_lost -= not o.popleft()[1]
 
     def round_trip_loss(self) -> float | None:
         """The share of TIMESYNC requests unanswered over RT_LOSS_WINDOW (lost either way); None before 20, or
         with none answered (a vehicle that does not answer TIMESYNC: unknown, not lost)."""
-        o = self._rt_outcomes
-        lost = sum(1 for _, ok in o if not ok)
-        if len(o) < 20 or lost == len(o):
+        n, lost = len(self._rt_outcomes), self._rt_lost     # (read every decision: O(1), not a sum)
+        if n < 20 or lost == n:
             return None
-        return lost / len(o)
+        return lost / n
 
     def _round_trip_stats(self) -> tuple[int, float, float]:
         if self._rtt_stats is None:
