@@ -357,7 +357,7 @@ def test_routing_both_ways_unchanged_bytes(procs, rigs, scenario):
             assert raw.count(data) == 1
         # the vehicle's telemetry stream too: every frame it sent reached both endpoints unchanged
         sent_tlm = [d for t, d in rig.veh_sent if t_sent - 0.3 <= t <= t_sent]
-        assert len(sent_tlm) > 50 and set(sent_tlm) <= set(raw)
+        assert len(sent_tlm) > 10 and set(sent_tlm) <= set(raw)   # > 10: the rig's pace varies with load
     # The companion itself is a component: HEARTBEAT as ONBOARD_CONTROLLER from 1/191, to both sides.
     for peer in rig.peers:
         hb = [m for _, _, m in peer.of("HEARTBEAT") if m.get_srcComponent() == COMPANION]

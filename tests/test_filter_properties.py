@@ -104,8 +104,9 @@ class Flight:
 
 
 def fly(barriers: BarrierSet, initial: dynamics.State, segments, duration: float, rate_hz: float,
-        keep_records: bool = False) -> Flight:
-    """Fly ``duration`` s: nominal ``segments[i]`` during [i·SEGMENT, (i+1)·SEGMENT), the last one held."""
+        keep_records: bool = False, stop_infeasible: bool = False) -> Flight:
+    """Fly ``duration`` s: nominal ``segments[i]`` during [i·SEGMENT, (i+1)·SEGMENT), the last one held;
+    ``stop_infeasible``: end at the first infeasible step (a property that judges only until then)."""
     v = Vehicle(PROFILE, initial, physics_hz=max(1000.0, rate_hz), rate_hz=rate_hz, seed=1, noise_scale=0.0)
     active = barriers.active()
     out = Flight()
@@ -130,6 +131,8 @@ def fly(barriers: BarrierSet, initial: dynamics.State, segments, duration: float
             out.infeasible += 1
             if out.first_infeasible is None:
                 out.first_infeasible = ts.t
+            if stop_infeasible:
+                break
         if keep_records:
             out.records.append(rec)
         thrust = PROFILE.thrust_curve.to_normalized(safe.F, F_MAX)
@@ -194,8 +197,6 @@ LAT_SETS = [("tilt",), ("lateral_position",), ("lateral_velocity",), ("lateral_p
 rate_cmd = st.builds(RateCommand, st.floats(0.0, F_MAX), st.floats(-2.0, 2.0), st.floats(-2.0, 2.0),
                      st.floats(-1.0, 1.0))
 
-_TOTALS = {"steps": 0, "infeasible": 0, "flights": 0, "flights_with_infeasible": 0, "worst": {}}
-
 
 @st.composite
 def scenarios(draw):
@@ -217,15 +218,15 @@ def scenarios(draw):
           suppress_health_check=[HealthCheck.too_slow], phases=[Phase.explicit, Phase.generate])
 @given(scenarios())
 def test_forward_invariance_under_adversarial_nominal(scn):
-    """min h ≥ −1e-3 on the true state for every active barrier, on every tick until the first
+    """min h ≥ H_TOL on the true state for every active barrier, on every tick until the first
     infeasible step (after one, the state may have left the invariant set and the theory no longer
-    applies); infeasible steps are counted and printed (pytest -s).
+    applies, so the flight ends there); when it came is printed (pytest -s).
 
-    Measured infeasible-step rate under this adversarial pilot (2 kHz; 12 examples per run, rates from runs of 20): ≈ 14 % of steps
-    overall — 0 % for altitude + tilt sets except altitude_position + tilt with a high constant thrust
-    (≈ 2 %: F ≥ 0 cannot decelerate a climb faster than g), and 25–75 % of steps for flights with a
-    lateral barrier (torque at ±20 N·m).  NOT rare: it is asserted nowhere, only reported; the paper
-    scenarios (tilt-capped nominal cascade) are where issue 3's "rare" applies."""
+    Infeasible steps are NOT rare under this adversarial pilot (measured when these flights ran their
+    whole 5 s: ≈ 14 % of steps overall; 0 % for altitude + tilt sets except altitude_position + tilt
+    with a high constant thrust, ≈ 2 %: F ≥ 0 cannot decelerate a climb faster than g; 25–75 % for
+    flights with a lateral barrier, torque at ±20 N·m).  The paper scenarios (tilt-capped nominal
+    cascade) are where issue 3's "rare" applies."""
     kinds, segs, seed = scn
     bs = barrier_set(kinds)
     # F* of the first step: the nominal thrust when no altitude barrier is active; with one, the
@@ -234,18 +235,11 @@ def test_forward_invariance_under_adversarial_nominal(scn):
     got = sample_inside(random.Random(seed), bs, F0)
     assert got is not None, f"no state inside the invariant set found for {kinds} at F={F0}"
     s0, euler = got
-    f = fly(bs, to_plant(s0, euler), segs, 5.0, PROPERTY_HZ)
-    T = _TOTALS
-    T["steps"] += f.steps
-    T["infeasible"] += f.infeasible
-    T["flights"] += 1
-    T["flights_with_infeasible"] += f.infeasible > 0
-    for k, h in f.min_h.items():
-        T["worst"][k] = min(T["worst"].get(k, math.inf), h)
-    print(f"\n{kinds} const={len(set(segs)) == 1} infeasible {f.infeasible}/{f.steps} "
-          f"(first at {f.first_infeasible}) min h before: "
-          + ", ".join(f"{k} {h:+.2e}@{f.min_h_t[k]:.2f}s" for k, h in f.min_h.items())
-          + f" | cumulative infeasible rate {T['infeasible'] / T['steps']:.2%}")
+    # Judged until the first infeasible step, so flown only until then (10 of the 12 end within 2.2 s).
+    f = fly(bs, to_plant(s0, euler), segs, 5.0, PROPERTY_HZ, stop_infeasible=True)
+    print(f"\n{kinds} const={len(set(segs)) == 1} flown {f.steps} steps, first infeasible at "
+          f"{f.first_infeasible} s; min h before: "
+          + ", ".join(f"{k} {h:+.2e}@{f.min_h_t[k]:.2f}s" for k, h in f.min_h.items()))
     for k, h in f.min_h.items():
         assert h >= H_TOL, (f"{k}: h = {h:.3e} at t = {f.min_h_t[k]:.3f} s while every QP so far was feasible "
                             f"(set {kinds}, seed {seed}, nominal {segs})")
