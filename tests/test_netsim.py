@@ -76,3 +76,13 @@ def test_a_clean_link_reads_as_clean_from_the_held_start_on():
     r = netsim.fly(DIVE)
     assert not any("link loss" in n or "braking hold" in n for n in r.notes), r.notes
     assert excess(r, "altitude_position") <= TOL, r.figures
+
+
+def test_at_100_hz_through_loss_and_jitter_both_ways_the_rates_uncertainty_keeps_the_set():
+    """10 % loss, 5 ms delay and 20 ms jitter each way at 100 Hz (the issue's fault case): reordered and lost
+    commands leave the vehicle's rates off the estimator's, so the lateral chain's last terms fell below zero while
+    both QPs said optimal and the truth left the set by 22 mm (seed 2, at 11.8 s).  With the estimate's k·σ of Ω
+    in the torque-level constraints (barriers.py _rate_margin) it stays within 5 mm."""
+    r = netsim.fly(lateral(13.0), faults=both(loss=0.1, delay=0.005, jitter=0.02), fault_seed=2, seed=2,
+                   rate_hz=100.0)
+    assert excess(r, "lateral_position") <= TOL, r.figures

@@ -156,3 +156,37 @@ def test_the_rate_limit_keeps_the_tilt_when_a_tight_velocity_set_goes_infeasible
     assert worst(scn, sim.run(scn))["tilt"] <= 0.0
     assert bs.set_param("QS_LV_AUTO", 0.0) is None and bs.rate_limit() is None
     assert worst(scn, sim.run(scn, barriers=bs))["tilt"] > 0.05
+
+
+@pytest.mark.parametrize("kind", ["lateral_position", "lateral_velocity", "tilt"])
+def test_the_rate_margin_is_each_rates_worst_case_over_its_interval(kind):
+    """barrier_constraint's rate_margin takes from b what an error of up to ε in each body rate can take: the
+    worst case over a dense sweep of each rate's interval (an independent computation: b re-evaluated with the
+    rate moved, no margin), summed over the axes; and nothing from the altitude kinds, whose b holds no rate."""
+    import random
+    from companion.law.barriers import barrier_constraint
+    from companion.law.state import Model, VehicleState
+    from mavlink_msgs.attitude import euler_to_rotmat
+    from mavlink_msgs.scenario import load_scenario
+    bs = BarrierSet(PAPER, load_scenario("unified").barriers)
+    cfg, poles = next((b.cfg, b.poles) for b in bs.active() if b.cfg.kind == kind)
+    model = Model.from_profile(PAPER)
+    rng = random.Random(11)
+    eps = (0.4, 0.3, 0.2)       # wide enough that a convex axis has its vertex inside (the exact case)
+    for _ in range(20):
+        R = euler_to_rotmat(rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-3, 3))
+        s = VehicleState(0.0, (rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), -2.0),
+                         tuple(rng.uniform(-1, 1) for _ in range(3)), R, tuple(rng.uniform(-1, 1) for _ in range(3)))
+        F = 0.9 * PAPER.actuator.thrust_max
+        b0 = barrier_constraint(cfg, poles, s, model, F=F).b
+        got = b0 - barrier_constraint(cfg, poles, s, model, F=F, rate_margin=eps).b
+        want = 0.0
+        for i, e in enumerate(eps):
+            lows = [barrier_constraint(cfg, poles, VehicleState(0.0, s.pos, s.vel, s.R, tuple(
+                w + (e * k / 50.0 if j == i else 0.0) for j, w in enumerate(s.omega))), model, F=F).b
+                for k in range(-50, 51)]
+            want += max(0.0, b0 - min(lows))
+        assert want > 0.0 and got == pytest.approx(want, rel=1e-9, abs=1e-12)
+    alt = next(b for b in bs.active() if b.cfg.kind == "altitude_position")
+    assert (barrier_constraint(alt.cfg, alt.poles, s, model, rate_margin=eps).b
+            == barrier_constraint(alt.cfg, alt.poles, s, model).b)

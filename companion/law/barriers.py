@@ -316,6 +316,42 @@ def _disturbance_margin(cfg: BarrierConfig, jets, gains: Sequence[float], eps: S
     return total
 
 
+# The kinds whose ECBF constraint's b holds the body rates Ω (torque is their input: Ω is one integration
+# below it); the altitude kinds' b does not (thrust is their input, z̈ = g − F·R33/m + d).
+RATE_KINDS = frozenset(("lateral_position", "lateral_velocity", "tilt"))
+
+
+def _rate_margin(cfg: BarrierConfig, state: VehicleState, model: Model, F: float | None,
+                 gains: Sequence[float], eps: Sequence[float]) -> float:
+    """How much the ECBF constraint's b can fall when the body rates are wrong by up to ``eps`` (rad/s per
+    axis): Σ_i max(0, b(Ω) − min b(Ω ± ε_i e_i)), a robust CBF against the estimate's error in Ω (Jankovic
+    2018; the estimator's k·σ of Ω as the bound).
+
+    Why: the rates are the state the torque acts on, so the chain's last terms move with them; under a jittery,
+    lossy link the estimator's input switches are uncertain and so is Ω (estimator.act_sigma grows P[Ω]), and
+    covering only position and velocity let the chain go negative while both QPs said optimal (netsim, 100 Hz,
+    10 % loss, 20 ms jitter: the lateral set left by 8–22 mm).  b is quadratic in each rate (Ω in R's
+    derivatives, Ω × IΩ in Ω̇), so two samples per axis and b(Ω) give the parabola, and its least value on the
+    interval is that axis's worst case, exactly."""
+    def b_at(omega):
+        s = VehicleState(state.t, state.pos, state.vel, state.R, omega, state.dist, state.dist_std)
+        jet = _barrier_jets(cfg, s, model, F)[0]
+        return jet.drift + sum(k * d for k, d in zip(gains, jet.derivs))
+    b0 = b_at(state.omega)
+    total = 0.0
+    for i, e in enumerate(eps):
+        if e <= 0.0:
+            continue
+        hi = b_at(tuple(w + (e if j == i else 0.0) for j, w in enumerate(state.omega)))
+        lo = b_at(tuple(w - (e if j == i else 0.0) for j, w in enumerate(state.omega)))
+        least = min(hi, lo)
+        curv = hi + lo - 2.0 * b0          # the parabola through the three: convex, its vertex may lie inside
+        if curv > 0.0 and abs(hi - lo) < 2.0 * curv:
+            least = b0 - (hi - lo) ** 2 / (8.0 * curv)
+        total += max(0.0, b0 - least)
+    return total
+
+
 # --------------------------------------------------------------------------------------------------
 # Barrier kinds
 
@@ -596,11 +632,13 @@ class Constraint:
 
 def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state: VehicleState, model: Model,
                        F: float | None = None, *, gains: Sequence[float] | None = None,
-                       dist_margin: Sequence[float] | None = None) -> Constraint:
+                       dist_margin: Sequence[float] | None = None,
+                       rate_margin: Sequence[float] | None = None) -> Constraint:
     """The ECBF constraint of barrier ``cfg`` at ``state``.
 
     ``dist_margin`` (m/s², world axes): a bound on the error of ``state.dist``; the constraint is tightened
-    by what that error can take from it (:func:`disturbance_margin`).
+    by what that error can take from it (:func:`disturbance_margin`).  ``rate_margin`` (rad/s, body axes): the
+    same for an error of ``state.omega`` (:func:`_rate_margin`; lateral kinds and tilt, whose b holds Ω).
     ``poles`` (λ_1..λ_δ > 0, poles[0] applied first, see ``ecbf_chain``); None means ``cfg.poles``.  Instead,
     raw ``gains`` K = (k0..k_{δ−1}) may be given (poles=None); they are checked with ``check_hurwitz`` and the
     chain is then left empty.  ``F``: None for altitude kinds (F is their input), the thrust F* otherwise.
@@ -626,4 +664,6 @@ def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state:
     b = jet.drift + sum(k * d for k, d in zip(gains, jet.derivs))
     if dist_margin is not None and cfg.kind != "tilt" and any(e > 0.0 for e in dist_margin):
         b -= _disturbance_margin(cfg, signal_jets, gains, dist_margin)
+    if rate_margin is not None and cfg.kind in RATE_KINDS and any(e > 0.0 for e in rate_margin):
+        b -= _rate_margin(cfg, state, model, F, gains, rate_margin)
     return Constraint(cfg.kind, jet.gain, b, jet.derivs[0], jet.derivs, chain, jet.drift, gains)

@@ -352,6 +352,12 @@ class StateEstimator:
         return ((sq(max(d[0], 0.0)), sq(max(d[1], 0.0)), sq(max(d[2], 0.0))),
                 (sq(max(d[6], 0.0)), sq(max(d[7], 0.0)), sq(max(d[8], 0.0))))
 
+    def omega_std(self) -> tuple[float, float, float]:
+        """1-σ of the body-rate estimate (rad/s)."""
+        self._flush()
+        d = self.kf.P.diagonal().tolist()
+        return tuple(math.sqrt(max(v, 0.0)) for v in d[OMG])
+
     @property
     def disturbance(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """The estimated external acceleration d (m/s², world) and angular acceleration δ (rad/s²)."""

@@ -75,11 +75,13 @@ class FilterRecord:
 EST_K_DEFAULT = 2.0
 
 
-def estimation_margins(std_pos, std_vel, k: float, std_dist=None) -> dict[str, tuple[float, ...]]:
+def estimation_margins(std_pos, std_vel, k: float, std_dist=None, std_omega=None) -> dict[str, tuple[float, ...]]:
     """How far inside its limits each barrier is enforced to cover the estimate's error: k·σ of the
-    constrained states (the filter sees the estimate; the safety claim is on the truth); and, under
+    constrained states (the filter sees the estimate; the safety claim is on the truth); under
     "disturbance", k·σ of the external acceleration's estimate (m/s², world), which every barrier's
-    constraint is made robust to (:func:`companion.law.barriers.disturbance_margin`)."""
+    constraint is made robust to (:func:`companion.law.barriers.disturbance_margin`); under "omega", k·σ of
+    the body rates (rad/s), which the torque-level barriers' constraints are made robust to (barriers.py
+    ``_rate_margin``)."""
     if k <= 0:
         return {}
     sx, sy, sz = (k * v for v in std_pos)
@@ -88,6 +90,8 @@ def estimation_margins(std_pos, std_vel, k: float, std_dist=None) -> dict[str, t
            "lateral_position": (sx, sy), "lateral_velocity": (vx, vy)}
     if std_dist is not None:
         out["disturbance"] = tuple(k * v for v in std_dist)
+    if std_omega is not None:
+        out["omega"] = tuple(k * v for v in std_omega)
     return out
 
 
@@ -149,8 +153,9 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     tau_nom = rates_to_torques(rates_nom, state.omega, model.inertia, gain)
     lat = barriers.active(LATERAL_KINDS)
     s_lat = _turned(state, 0.5 * hold) if hold > 0.0 and lat else state
-    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, s_lat, model, F=F_star, dist_margin=dm)
-             for b in lat]
+    wm = margins.get("omega") if margins else None
+    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, s_lat, model, F=F_star, dist_margin=dm,
+                                rate_margin=wm) for b in lat]
     in_cons, tau_z = torque_input_constraints(profile, F_star, tau_nom[2])
     cx = cy = 1.0
     if gain != tuple(profile.rate_gain):
