@@ -321,34 +321,61 @@ def _disturbance_margin(cfg: BarrierConfig, jets, gains: Sequence[float], eps: S
 RATE_KINDS = frozenset(("lateral_position", "lateral_velocity", "tilt"))
 
 
-def _rate_margin(cfg: BarrierConfig, state: VehicleState, model: Model, F: float | None,
+def _rate_margin(cfg: BarrierConfig, jets, state: VehicleState, model: Model, F: float | None,
                  gains: Sequence[float], eps: Sequence[float]) -> float:
     """How much the ECBF constraint's b can fall when the body rates are wrong by up to ``eps`` (rad/s per
-    axis): Σ_i max(0, b(Ω) − min b(Ω ± ε_i e_i)), a robust CBF against the estimate's error in Ω (Jankovic
-    2018; the estimator's k·σ of Ω as the bound).
+    axis): Σ_i max(0, b(Ω) − min b(Ω + δ e_i) over |δ| ≤ ε_i), a robust CBF against the estimate's error in Ω
+    (Jankovic 2018; the estimator's k·σ of Ω as the bound).
 
     Why: the rates are the state the torque acts on, so the chain's last terms move with them; under a jittery,
     lossy link the estimator's input switches are uncertain and so is Ω (estimator.act_sigma grows P[Ω]), and
     covering only position and velocity let the chain go negative while both QPs said optimal (netsim, 100 Hz,
-    10 % loss, 20 ms jitter: the lateral set left by 8–22 mm).  b is quadratic in each rate (Ω in R's
-    derivatives, Ω × IΩ in Ω̇), so two samples per axis and b(Ω) give the parabola, and its least value on the
-    interval is that axis's worst case, exactly."""
-    def b_at(omega):
-        s = VehicleState(state.t, state.pos, state.vel, state.R, omega, state.dist, state.dist_std)
-        jet = _barrier_jets(cfg, s, model, F)[0]
-        return jet.drift + sum(k * d for k, d in zip(gains, jet.derivs))
-    b0 = b_at(state.omega)
+    10 % loss, 20 ms jitter: the lateral set left by 8–22 mm).
+
+    Exact and cheap: Ω enters each signal only through its last two derivatives, s^(δ−1) ∝ Ṙ_i3 (linear in Ω)
+    and s^(δ) ∝ the drift of R̈_i3 (quadratic: [Ω]×², Ω × IΩ), and b is linear in both (δ ≥ 3 for the
+    rectellipse kinds, so s^(δ−1) never meets itself in h^(δ); tilt is R33 itself).  So
+    Δb = Σ_s A_s·Δs^(δ−1) + B_s·Δs^(δ) with A_s, B_s the signal's sensitivities (those of
+    :func:`_signal_sensitivity`, in closed form), and along each rate Δb is a parabola: its three values at 0, ±ε_i give its least value
+    on the interval exactly."""
+    delta = RELATIVE_DEGREE[cfg.kind]
+    if jets is None:                               # tilt: h = R33 − cos θ, b = R̈33 + k1·Ṙ33 + k0·h
+        rows = [(2, gains[1], 1.0)]
+    else:
+        k = -F / model.mass                        # s^(δ−1) = k·Ṙ_i3, s^(δ) drift = k·R̈_i3 (lateral_jet)
+        rows = []
+        r = cfg.r
+        for i, (c, p, jet) in enumerate(zip(cfg.center, cfg.limit, jets)):
+            # _signal_sensitivity's ∂h^(k)/∂s^(j) = −k!·r/(p·j!)·(w^(r−1))_(k−j) at j = δ−1, δ needs only the first
+            # two coefficients of w^(r−1), w = (s − c)/p: w0^(r−1) and (r−1)·w0^(r−2)·w1, with w1 = ṡ/p.
+            w0, w1 = (jet.derivs[0] - c) / p, jet.derivs[1] / p
+            pc0 = w0 ** (r - 1)
+            pc1 = (r - 1) * w0 ** (r - 2) * w1
+            A = gains[delta - 1] * (-r / p) * pc0 + (-delta * r / p) * pc1     # ∂b/∂s^(δ−1)
+            B = (-r / p) * pc0                                                  # ∂b/∂s^(δ)
+            rows.append((i, k * A, k * B))
+    base = [_column3(state, model, i)[1:3] for i, _, _ in rows]
+
+    def change(omega) -> float:
+        moved = VehicleState(state.t, state.pos, state.vel, state.R, omega, state.dist, state.dist_std)
+        total = 0.0
+        for (i, A, B), (d1, d2) in zip(rows, base):
+            _, e1, e2, _ = _column3(moved, model, i)
+            total += A * (e1 - d1) + B * (e2 - d2)
+        return total
+
+    w = state.omega
     total = 0.0
-    for i, e in enumerate(eps):
+    for axis, e in enumerate(eps):
         if e <= 0.0:
             continue
-        hi = b_at(tuple(w + (e if j == i else 0.0) for j, w in enumerate(state.omega)))
-        lo = b_at(tuple(w - (e if j == i else 0.0) for j, w in enumerate(state.omega)))
+        hi = change(tuple(x + e if j == axis else x for j, x in enumerate(w)))
+        lo = change(tuple(x - e if j == axis else x for j, x in enumerate(w)))
         least = min(hi, lo)
-        curv = hi + lo - 2.0 * b0          # the parabola through the three: convex, its vertex may lie inside
+        curv = hi + lo                 # the parabola through (−ε, lo), (0, 0), (ε, hi): convex, its vertex may lie inside
         if curv > 0.0 and abs(hi - lo) < 2.0 * curv:
-            least = b0 - (hi - lo) ** 2 / (8.0 * curv)
-        total += max(0.0, b0 - least)
+            least = -(hi - lo) ** 2 / (8.0 * curv)
+        total += max(0.0, -least)
     return total
 
 
@@ -665,5 +692,5 @@ def barrier_constraint(cfg: BarrierConfig, poles: Sequence[float] | None, state:
     if dist_margin is not None and cfg.kind != "tilt" and any(e > 0.0 for e in dist_margin):
         b -= _disturbance_margin(cfg, signal_jets, gains, dist_margin)
     if rate_margin is not None and cfg.kind in RATE_KINDS and any(e > 0.0 for e in rate_margin):
-        b -= _rate_margin(cfg, state, model, F, gains, rate_margin)
+        b -= _rate_margin(cfg, signal_jets, state, model, F, gains, rate_margin)
     return Constraint(cfg.kind, jet.gain, b, jet.derivs[0], jet.derivs, chain, jet.drift, gains)
