@@ -113,6 +113,27 @@ class AttitudeTarget:
         return None
 
 
+# SET_POSITION_TARGET_LOCAL_NED with only the velocity valid (position, acceleration, yaw and yaw rate ignored):
+# MAVSDK's set_velocity_ned, ArduPilot GUIDED's velocity target.  Velocity zero is a brake to a stop.
+VELOCITY_ONLY_MASK = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+
+
+def stop_target(time_boot_ms: int, target_system: int, target_component: int):
+    """SET_POSITION_TARGET_LOCAL_NED: velocity zero in MAV_FRAME_LOCAL_NED, everything else ignored."""
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, mavlink.MAV_FRAME_LOCAL_NED,
+        VELOCITY_ONLY_MASK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def is_stop_target(msg) -> bool:
+    """A SET_POSITION_TARGET_LOCAL_NED that :func:`stop_target` would have built (any time and target)."""
+    return (msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED and msg.type_mask == VELOCITY_ONLY_MASK
+            and msg.vx == 0.0 and msg.vy == 0.0 and msg.vz == 0.0)
+
+
 def nonfinite_fields(msg) -> list[str]:
     """Names of float fields of a decoded message that are NaN or infinite (arrays included)."""
     bad = []

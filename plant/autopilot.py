@@ -21,6 +21,10 @@ values with the simulated time and is asked, at physics rate, for the thrust and
   stays OFFBOARD; like PX4's mode fallback (ClearCondition::WhenConditionClears) the failsafe clears
   when setpoints come again, and OFFBOARD resumes.  PX4 emulated with manual control present (what
   the parameter is for); without RC, PX4 replaces actions 0–2 by NAV_RCL_ACT's.
+* A zero-velocity SET_POSITION_TARGET_LOCAL_NED (MAVSDK's set_velocity_ned(0, 0, 0), ArduPilot GUIDED's
+  velocity target; the companion sends it to ArduCopter when it cannot fly its law: :meth:`accept_stop`)
+  in OFFBOARD/GUIDED brakes to a stop and holds there (the brake below) until the next attitude target.  Other
+  position targets are refused by the node (the setpoint-kinds issue).
 * Brake: the lean demand is −BRAKE_GAIN·v (|a| ≤ XY_ACC_MAX) until the horizontal speed is below
   BRAKE_CAPTURE_V; only then is the hold point captured, so the hold does not pull the vehicle back
   to where the failsafe began.
@@ -207,6 +211,7 @@ class Autopilot:
         self._climb_vz = 0.0                  # NED vertical speed demanded in "climb" mode
         self._z_ref: float | None = None      # moving altitude target ("climb", timeout hold); None: capture
         self._pos_ref: list | None = None     # position-hold target (x, y, z); None: capture
+        self.stopping = False                 # the newest setpoint is a zero-velocity target: brake and hold
         self._last_t: float | None = None
         self._refresh()
 
@@ -228,6 +233,8 @@ class Autopilot:
         self._fixed_thrust = not self.ardupilot or self._thrust_mode == "newtons"   # F = thrust_n, no call
         if not self.armed:
             self._law = "off"
+        elif self.stopping and self.offboard and not self.timed_out:
+            self._law = "brake"        # a zero-velocity target: brake to a stop, hold where it stopped
         elif self.following:
             sp = self.setpoint
             self._law = "attitude" if sp.attitude_valid else "rates"
@@ -271,6 +278,7 @@ class Autopilot:
             self.hold_yaw, self.failsafe, self._touchdown = None, None, None
             if self.ardupilot:
                 self.flying, self.takeoff_z, self.setpoint = False, None, None
+            self.stopping = False
         self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
 
@@ -292,6 +300,8 @@ class Autopilot:
             # PX4: a mode switch during a failsafe is the user taking over; it ends the failsafe.
             self.failsafe, self.timed_out, self._touchdown = None, False, None
             self._pos_ref, self._z_ref, self.hold_yaw = None, None, None
+        if custom_mode != self.custom_mode:
+            self.stopping = False                # a mode change voids a velocity target too
         self.custom_mode = custom_mode
         self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
@@ -332,8 +342,33 @@ class Autopilot:
             self._pos_ref, self.hold_yaw = None, None
             self._refresh()
 
+    def accept_stop(self, t: float) -> tuple[str | None, str | None]:
+        """A zero-velocity SET_POSITION_TARGET_LOCAL_NED at sim time t: (why it is ignored, or None; a message).
+
+        PX4 in OFFBOARD and ArduCopter in GUIDED take it as a velocity setpoint of zero: their position
+        controllers brake to a stop (the brake of the failsafes here, which then holds the point it stopped at;
+        ArduCopter holds the zero velocity, PX4 too).  It is a setpoint like any other for the offboard timeout;
+        ArduCopter's GUID_TIMEOUT on a velocity target stops the vehicle, which it is doing already."""
+        if not (self.armed and self.offboard):
+            return "not armed in the offboard mode", None
+        if self.ardupilot and not self.flying:
+            return "not flying (ArduCopter takes targets only in flight)", None
+        if not self.stopping:
+            self._pos_ref, self._z_ref, self.hold_yaw = None, None, None    # capture where the brake ends
+        self.stopping = True
+        self.setpoint_time = t
+        resumed, self.timed_out = self.timed_out, False
+        was, self.failsafe = self.failsafe, None
+        self._refresh()
+        if resumed or was:
+            return None, "zero-velocity target: braking to a stop" + (f" ({was[0]} failsafe cleared)" if was else "")
+        return None, None
+
     def accept_setpoint(self, sp: AttitudeTarget, t: float) -> str | None:
         """Store a validated setpoint received at sim time t; a message if control resumes."""
+        if self.stopping:
+            self.stopping = False
+            self._pos_ref, self._z_ref, self.hold_yaw = None, None, None
         if t - self.setpoint_time > OFFBOARD_MAX_GAP:
             self.stream_start = t
         self.setpoint = sp
@@ -395,8 +430,10 @@ class Autopilot:
             self.ready = True
             self.set_mode(ARDUCOPTER_STABILIZE, t)
             return READY_TEXT
-        if (self.armed and self.offboard and self.setpoint is not None and not self.timed_out
+        if (self.armed and self.offboard and (self.setpoint is not None or self.stopping) and not self.timed_out
+                and not (self.stopping and self.ardupilot)   # a velocity target's timeout stops: it is stopping
                 and not self._fresh(t)):
+            self.stopping = False
             self.timed_out = True
             self.hold_yaw = None
             self._z_ref = None
@@ -425,7 +462,7 @@ class Autopilot:
                 msg = f"takeoff complete at {-s[2]:.2f} m"
         elif self.flying and on_ground and self.armed:
             self.flying = False               # landed: the next flight needs NAV_TAKEOFF
-            self.setpoint, self.timed_out, self._pos_ref = None, False, None
+            self.setpoint, self.timed_out, self._pos_ref, self.stopping = None, False, None, False
             self._refresh()
             msg = "landed: attitude targets need MAV_CMD_NAV_TAKEOFF again"
         if self._z_ref is not None and self._law in ("rates", "attitude", "levelclimb"):

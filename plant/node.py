@@ -38,7 +38,8 @@ from dataclasses import dataclass, field
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.link import Link, wait_any
 from mavlink_msgs.attitude import quat_to_euler
-from mavlink_msgs.messages import AttitudeTarget, command_ack, heartbeat, param_id, param_value, statustext
+from mavlink_msgs.messages import (AttitudeTarget, command_ack, heartbeat, is_stop_target, param_id, param_value,
+                                   statustext)
 
 from . import geo
 from .autopilot import READY_TEXT, Quiet
@@ -334,6 +335,21 @@ class Node:
                 self._reject("setpoint", why)
                 return None
             return sp
+        if t == "SET_POSITION_TARGET_LOCAL_NED":
+            if not self._for_us(msg):
+                return None
+            if not is_stop_target(msg):
+                self.counters.rejected_setpoints += 1
+                self._reject("setpoint", f"SET_POSITION_TARGET_LOCAL_NED frame {msg.coordinate_frame} type_mask "
+                             f"{msg.type_mask}: only a zero velocity (a brake to a stop) is emulated")
+                return None
+            why, said = self.v.autopilot.accept_stop(self.v.t)
+            if why is not None:
+                self.counters.ignored_setpoints += 1
+                self._reject("setpoint", f"zero-velocity target: {why}", verb="ignored")
+            elif said:
+                self._announce(said)
+            return None
         if t in ("COMMAND_LONG", "COMMAND_INT"):
             if self._for_us(msg):
                 self._command(msg)

@@ -135,3 +135,30 @@ def test_thrust_sent_is_the_safe_force_after_arducopters_angle_boost(procs, scen
         produced = PROFILE.thrust_curve.to_newtons(m.thrust, fmax) / (cos_tilt if boost else 1.0)
         assert produced == pytest.approx(min(float(row["F"]), fmax / (cos_tilt if boost else 1.0)), rel=2e-3, abs=1e-3), \
             (m.thrust, row["F"])
+
+
+def test_telemetry_too_sparse_to_fly_on_makes_arducopter_brake_on_its_own(procs, scenario, tmp_path):  # noqa: F811
+    """Streams lowered to 4 Hz (MAVProxy's defaults): the law is not flown on such ticks, and ArduCopter's
+    GUID_TIMEOUT would only level the vehicle and let it coast (measured beside a ×5 SITL: +0.57 m past the
+    limit), so the companion sends GUIDED velocity 0 (SET_POSITION_TARGET_LOCAL_NED), which its position
+    controller brakes to, and says so; nothing else meanwhile; back at 100 Hz it flies the law again."""
+    from mavlink_msgs.messages import is_stop_target
+    rig = ardurig(procs, scenario, tmp_path, guid_options=8)
+    try:
+        rig.up()
+        assert rig.pump(4.0, until=lambda: len(safe_setpoints(rig)) > 100)
+        rig.tlm_hz = 4.0
+        t_low = time.monotonic()
+        assert rig.pump(3.0, until=lambda: first_text(rig.gcs, "GUIDED velocity 0", t_low)), \
+            [s for _, s in rig.gcs.texts(t_low)]
+        t_said = first_text(rig.gcs, "GUIDED velocity 0", t_low)[0]
+        rig.pump(1.5)
+        stops = [m for _, _, m in rig.veh.of("SET_POSITION_TARGET_LOCAL_NED", t_low)
+                 if m.get_srcComponent() == COMPANION]
+        assert len(stops) >= 4 and all(is_stop_target(m) and m.target_system == 1 for m in stops), stops
+        assert safe_setpoints(rig, t_said + 0.1) == []               # no attitude target flown on 4 Hz
+        rig.tlm_hz = 100.0
+        t_back = time.monotonic()
+        assert rig.pump(3.0, until=lambda: len(safe_setpoints(rig, t_back)) > 20)
+    finally:
+        rig.close()

@@ -243,3 +243,41 @@ def test_ready_delay_is_ardupilot_only_and_not_negative(tmp_path):
             assert "--ready-delay" in p.stderr()
         finally:
             p.kill()
+
+
+@pytest.mark.parametrize("dialect", ["ardupilot", "px4"])
+def test_a_zero_velocity_target_brakes_to_a_stop_and_holds_there(tmp_path, client, dialect):
+    """SET_POSITION_TARGET_LOCAL_NED with only a zero velocity valid (ArduCopter GUIDED's velocity target, MAVSDK's
+    set_velocity_ned(0, 0, 0)): the position controller brakes to a stop and holds there, with the altitude, until
+    the next attitude target; a target with a velocity other than zero is refused (not emulated).  ArduCopter's
+    GUID_TIMEOUT without it lets the vehicle coast (the test above): this is what the companion sends it when it
+    cannot fly its law."""
+    truth = tmp_path / "truth.csv"
+    plant = start_plant(tmp_path, "--connect", f"udpout:127.0.0.1:{client.port}", "--dialect", dialect,
+                        "--position", "0,0,-4", "--velocity", "0,1.5,0", "--noise", "none", "--rate-hz", "50",
+                        "--speed", "4", "--setpoint-timeout", "1", "--truth-log", str(truth), "--duration", "60")
+    try:
+        assert client.heartbeat() is not None, plant.stderr()
+        stream(client, 0.5, thrust=PAPER_HOVER if dialect == "px4" else 0.5)
+        t_stop = sim_ms(client) / 1000.0
+        client.conn.mav.set_position_target_local_ned_send(0, 1, 1, apm.MAV_FRAME_LOCAL_NED, 0b110111000111,
+                                                           0, 0, 0, 0.5, 0, 0, 0, 0, 0, 0, 0)
+        assert said(client, "only a zero velocity", 1.0) is not None      # a moving target: refused
+        end = time.monotonic() + 4.0 / 4
+        while time.monotonic() < end:                                      # 4 s sim of stop targets at 25 Hz wall
+            client.conn.mav.set_position_target_local_ned_send(0, 1, 1, apm.MAV_FRAME_LOCAL_NED, 0b110111000111,
+                                                               0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+            client.poll(0.04)
+        hb = client.heartbeat(2.0)
+        assert hb.custom_mode == (GUIDED if dialect == "ardupilot" else OFFBOARD)
+        assert plant.stop(check=True) == 0
+    finally:
+        plant.kill()
+    rows = truth_rows(truth)
+    y0 = window(rows, t_stop - 0.05, t_stop + 0.05)[-1]["y"]
+    z0 = window(rows, t_stop - 0.05, t_stop + 0.05)[-1]["z"]
+    # Braked: 1.5 m/s stops within its braking distance at the brake's lean limit (v²/2a, with the gain's lag).
+    held = window(rows, t_stop + 2.5, t_stop + 4.0)
+    assert held and all(math.hypot(r["vx"], r["vy"]) < 0.05 for r in held)
+    assert all(r["y"] - y0 < 1.5 ** 2 / (2 * XY_ACC_MAX) + 1.5 / 4.0 + 0.1 for r in held), (held[-1]["y"], y0)
+    assert all(abs(r["z"] - z0) < 0.1 for r in held)

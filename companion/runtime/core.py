@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from mavlink_msgs.attitude import euler_to_quat
 from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
 from mavlink_msgs.messages import (RATES_IGNORE, AttitudeTarget, command_ack, f32, heartbeat, param_id,
-                                   param_value, statustext)
+                                   param_value, statustext, stop_target)
 from mavlink_msgs.profile import Profile
 
 from ..law.config import BarrierSet, KIND_CODES
@@ -96,6 +96,12 @@ RATE_MIN_HZ = 20.0
 # TICK_GAP_MAX of wall time is not flown on at all (a command sized for 10 ms acted for 0.25 s, and crashed).
 TICK_GAP_MAX = 1.0 / RATE_MIN_HZ
 RATE_ASK_PERIOD = 1.0        # s between re-requests while the rate is low
+# When the ticks are too sparse to fly the law on (below RATE_MIN_HZ, or a gap above TICK_GAP_MAX, in wall or in
+# the vehicle's time), PX4's offboard-loss failsafe (COM_OF_LOSS_T, set at start-up) brakes and holds; ArduCopter's
+# GUID_TIMEOUT only levels and lets the vehicle coast (measured, ×5 SITL, MAVProxy's 4 Hz stream request at
+# 0.3 m/s toward the limit: +0.57 m past it), so it is sent a zero-velocity GUIDED target instead: its position
+# controller brakes to a stop.  At most once per STOP_PERIOD of vehicle time.
+STOP_PERIOD = 0.05
 REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
 # Real time: a command is certified on the estimate predicted to the vehicle time it will act at
 # (runtime/clock.py), at most MAX_LEAD past the newest telemetry (beyond that the estimate is too old
@@ -168,6 +174,7 @@ class CoreCounters:
     time_resets: int = 0         # the vehicle's clock went back (a reboot): estimator restarted
     timing_holds: int = 0        # episodes of telemetry later than the loop covers (braking hold)
     gap_skips: int = 0           # ticks not answered: too long after the one before (TICK_GAP_MAX)
+    stop_targets: int = 0        # zero-velocity targets sent (ArduPilot: the law could not be flown)
     foreign_system: int = 0      # vehicle-link messages from a system other than the bound vehicle
     refused: dict = field(default_factory=dict)   # policy refusals by what was refused ("MAV_CMD_DO_REPOSITION")
 
@@ -252,6 +259,8 @@ class CompanionCore:
         self._unpaired = 0                    # telemetry streams at different stamps: step on ATTITUDE
         self._last_tlm_wall: float | None = None
         self._last_tick_t: float | None = None
+        self._tick_vgap = 0.0                 # vehicle s between the newest two ticks
+        self._stop_t: float | None = None     # vehicle time of the newest zero-velocity target (None: not stopping)
         self._pending_tick: float | None = None   # lockstep: tick waiting for its nominal
         self._pending_deadline = 0.0
         self._nominal_stamp = -math.inf       # time_boot_ms/1000 of the newest nominal
@@ -527,6 +536,7 @@ class CompanionCore:
             if self.cfg.lockstep_wait <= 0 or self._pending_tick is not None:
                 return []
             return list(self._last_answer)
+        self._tick_vgap = 0.0 if self._last_tick_t is None else t - self._last_tick_t
         if self._last_tick_t is not None and 0.0 < t - self._last_tick_t < 0.1:
             # The hold of each command is the telemetry period: the median of the last 16 (vehicle time).
             gaps = self._tick_gaps
@@ -594,14 +604,17 @@ class CompanionCore:
         if self.hold == "telemetry" or not self.estimator.ready:
             return []
         if self.rate_low is not None and self.rate_low < RATE_MIN_HZ:
-            return []                        # too few ticks to keep the promise: the vehicle's failsafe holds
+            return self._vehicle_stop()      # too few ticks to keep the promise: the vehicle brakes on its own
         w = self._tick_walls
         if self.cfg.lockstep_wait <= 0 and len(w) >= 2:
-            gap = w[-1] - w[-2]                        # the gap before the newest tick: the period it implies
+            # The gap before the newest tick, the period it implies: in wall time (our own stalls) and in the
+            # vehicle's (a rate lowered beside a ×5 SITL: 4 Hz of the vehicle's is 20 Hz of the wall).
+            gap = max(w[-1] - w[-2], self._tick_vgap)
             if gap > TICK_GAP_MAX:
                 self.counters.gap_skips += 1
                 return self._say(mavlink.MAV_SEVERITY_WARNING, f"telemetry gap {gap * 1000:.0f} ms > "
-                                 f"{TICK_GAP_MAX * 1000:.0f} ms: not flying on it", key="gap", now=now)
+                                 f"{TICK_GAP_MAX * 1000:.0f} ms: not flying on it", key="gap", now=now
+                                 ) + self._vehicle_stop()
         t_act = self.act_time(now)
         if self.cfg.lockstep_wait <= 0:
             # A lost command leaves the one before acting a period longer: the switch is late by the hold
@@ -620,6 +633,25 @@ class CompanionCore:
             self.hold = None
             out += self._say(mavlink.MAV_SEVERITY_NOTICE, "commander back: resuming")
         return out + self._send_safe(*res, state.t, now)
+
+    def _vehicle_stop(self) -> list[Out]:
+        """The law cannot be flown on these ticks: ArduCopter gets a zero-velocity target (STOP_PERIOD), which
+        its position controller brakes to; PX4 is left to its offboard-loss failsafe, which brakes by itself."""
+        if self.dialect != "ardupilot" or not self.following or self._last_tick_t is None:
+            return []
+        t = self._last_tick_t
+        if self._stop_t is not None and t - self._stop_t < STOP_PERIOD:
+            return []
+        first = self._stop_t is None
+        self._stop_t = t
+        self.counters.stop_targets += 1
+        self.estimator.input_unknown()       # ArduCopter flies its own controller now
+        self._last_answer = [Out(VEHICLE, msg=stop_target(int(round(t * 1000)), self.system_id, COMP_AUTOPILOT))]
+        out = list(self._last_answer)
+        if first:
+            out += self._say(mavlink.MAV_SEVERITY_WARNING, "telemetry too sparse to fly the barriers on: "
+                             "GUIDED velocity 0 (ArduCopter brakes to a stop)")
+        return out
 
     def _watch_timing(self, now: float) -> list[Out]:
         """The braking hold for a link worse than the loop covers: telemetry late (DELAY_HOLD) or lost
@@ -683,6 +715,7 @@ class CompanionCore:
         sp = AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=int(round(t * 1000)),
                                          target_system=self.system_id, target_component=COMP_AUTOPILOT)
         self._last_cmd_t = t
+        self._stop_t = None                  # flying the law again (after a zero-velocity target, if any)
         if self.following:
             self.estimator.command_sent(thrust_force(thrust, R33, self.profile, self.angle_boost),
                                         (safe.p, safe.q, safe.r), t)
