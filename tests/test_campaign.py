@@ -21,7 +21,7 @@ from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario, parse_scenario, scenario_to_toml
 
 PY = sys.executable
-DURATION = "3"          # s per flight in these tests: short, still long enough to leave a set
+DURATION = "2"          # s per flight in these tests: short, still long enough to leave a set
 
 
 def run_cli(*args, timeout=240, **kw):

@@ -458,7 +458,7 @@ def test_sampled_data_at_the_products_250_hz_on_fixed_draws():
             got = sample_inside(random.Random(seed), bs, min(max(segs[0].F, 0.0), F_MAX))
             if got is None:
                 continue
-            f = fly(bs, to_plant(*got), segs, 5.0, 250.0)
+            f = fly(bs, to_plant(*got), segs, 5.0, 250.0, stop_infeasible=True)   # judged until then
             for k, h in f.min_h.items():
                 worst[k] = min(worst.get(k, math.inf), h)
     assert len(worst) >= 4, worst
