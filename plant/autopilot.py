@@ -299,7 +299,7 @@ class Autopilot:
         if self.failsafe is not None:
             # PX4: a mode switch during a failsafe is the user taking over; it ends the failsafe.
             self.failsafe, self.timed_out, self._touchdown = None, False, None
-            self._pos_ref, self._z_ref, self.hold_yaw = None, None, None
+            self._recapture()
         if custom_mode != self.custom_mode:
             self.stopping = False                # a mode change voids a velocity target too
         self.custom_mode = custom_mode
@@ -342,6 +342,10 @@ class Autopilot:
             self._pos_ref, self.hold_yaw = None, None
             self._refresh()
 
+    def _recapture(self) -> None:
+        """The next hold captures its point, altitude and yaw anew (where the vehicle is when it starts)."""
+        self._pos_ref, self._z_ref, self.hold_yaw = None, None, None
+
     def accept_stop(self, t: float) -> tuple[str | None, str | None]:
         """A zero-velocity SET_POSITION_TARGET_LOCAL_NED at sim time t: (why it is ignored, or None; a message).
 
@@ -354,7 +358,7 @@ class Autopilot:
         if self.ardupilot and not self.flying:
             return "not flying (ArduCopter takes targets only in flight)", None
         if not self.stopping:
-            self._pos_ref, self._z_ref, self.hold_yaw = None, None, None    # capture where the brake ends
+            self._recapture()                    # the brake holds where it ends
         self.stopping = True
         self.setpoint_time = t
         resumed, self.timed_out = self.timed_out, False
@@ -368,7 +372,7 @@ class Autopilot:
         """Store a validated setpoint received at sim time t; a message if control resumes."""
         if self.stopping:
             self.stopping = False
-            self._pos_ref, self._z_ref, self.hold_yaw = None, None, None
+            self._recapture()
         if t - self.setpoint_time > OFFBOARD_MAX_GAP:
             self.stream_start = t
         self.setpoint = sp

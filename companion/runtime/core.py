@@ -537,10 +537,10 @@ class CompanionCore:
                 return []
             return list(self._last_answer)
         self._tick_vgap = 0.0 if self._last_tick_t is None else t - self._last_tick_t
-        if self._last_tick_t is not None and 0.0 < t - self._last_tick_t < 0.1:
+        if 0.0 < self._tick_vgap < 0.1:
             # The hold of each command is the telemetry period: the median of the last 16 (vehicle time).
             gaps = self._tick_gaps
-            gaps.append(t - self._last_tick_t)
+            gaps.append(self._tick_vgap)
             if len(gaps) > 16:
                 gaps.pop(0)
             self.filter.hold = sorted(gaps)[len(gaps) // 2]
@@ -646,8 +646,7 @@ class CompanionCore:
         self._stop_t = t
         self.counters.stop_targets += 1
         self.estimator.input_unknown()       # ArduCopter flies its own controller now
-        self._last_answer = [Out(VEHICLE, msg=stop_target(int(round(t * 1000)), self.system_id, COMP_AUTOPILOT))]
-        out = list(self._last_answer)
+        out = [Out(VEHICLE, msg=stop_target(int(round(t * 1000)), self.system_id, COMP_AUTOPILOT))]
         if first:
             out += self._say(mavlink.MAV_SEVERITY_WARNING, "telemetry too sparse to fly the barriers on: "
                              "GUIDED velocity 0 (ArduCopter brakes to a stop)")
