@@ -330,7 +330,9 @@ def test_commander_and_gcs_attacks_in_one_flight(procs, rigs, scenario, tmp_path
     text = said(rig, f"refused PARAM_SET from the {CMDR}", t)
     assert "operator's" in text, text
     assert rig.pump(3.0, until=lambda: param_values(cm, "COM_OF_LOSS_T", t, 1))
-    assert [m.param_value for m in param_values(cm, "COM_OF_LOSS_T", t, 1)] == [pytest.approx(before)]
+    # every PARAM_VALUE the vehicle sent since says the old value (another read's answer may land here too:
+    # a fresh clone's CI saw two, both unchanged)
+    assert all(m.param_value == pytest.approx(before) for m in param_values(cm, "COM_OF_LOSS_T", t, 1))
     assert read_param(rig, "COM_OF_LOSS_T", comp=1) == pytest.approx(before) and abs(before - 30.0) > 1
     assert not [s for s in plant_texts(gcs, t) if "COM_OF_LOSS_T" in s]
 
