@@ -117,6 +117,34 @@ def test_the_estimator_switches_to_its_gust_model_in_gusts_only():
     assert gusty_share(0.1 * PAPER.frame.mass * PAPER.frame.gravity) > 0.8
 
 
+# Campaign flight 82 (seed 1): paper profile, a lateral velocity set of ±1.68 × ±2.74 m/s (r = 8, poles 14.5 /s)
+# and an altitude set, wind 17 % of the weight with gusts of 0.11 N (σ, τ 2.5 s) at almost no noise (×0.04).
+# The Kalman filter's d lagged a gust by up to 0.2 m/s² while its σ said 0.008: the chain assumes ḋ = 0.
+GUST_LV = Scenario(
+    "gust-lateral-velocity", "campaign seed 1, flight 82", "paper", 10.0, 1967035087, 0.040365241511229,
+    Initial((0.0, 0.0, -6.841251254541894), (0.8090161837168859, -0.109552195974362, -0.096142326149683)),
+    Reference((2.6351749986543376, 2.532429384442911, 3.457531335151921),
+              (0.9476113845897407, 0.4361932286828145, 0.5677881967996126), (0.0, 0.0, -7.838609493081768),
+              "atan2"),
+    (BarrierConfig("altitude_position", (-7.838609493081768,), (2.273845804677012,), 8, (3.09064175386545,) * 2),
+     BarrierConfig("lateral_velocity", (0.0, 0.0), (1.6760763328885702, 2.737917841455562), 8,
+                   (14.460169574117224,) * 3)),
+    wind=Wind((-0.5409191653622247, 0.5453161766190814, 0.0), 0.10713331209320098, 2.4630002723718913))
+
+
+def test_the_disturbance_margin_covers_how_far_d_may_walk_over_the_chain(monkeypatch):
+    """Each barrier is robust to d's error over its chain's horizon T = Σ 1/λ (k·q_d·√T on top of k·σ_d),
+    not only to σ_d now; without the walk the gust takes the truth out of the velocity set."""
+    from companion.law.safety_filter import horizon_disturbance
+    assert horizon_disturbance((0.3, 0.4), (0.0,), (2.0,)) == (0.3, 0.4)
+    # T = 1/2 + 1/4 = 0.75 s, q = 0.2: √(0.3² + 0.2²·0.75) exactly
+    assert horizon_disturbance((0.3,), (0.2,), (2.0, 4.0))[0] == pytest.approx(math.sqrt(0.09 + 0.03), rel=1e-12)
+    held = worst(GUST_LV, sim.run(GUST_LV))
+    assert held["lateral_velocity"] <= 0.005 and held["altitude_position"] <= 0.005, held
+    monkeypatch.setattr(StateEstimator, "dist_walk", lambda self: 0.0)
+    assert worst(GUST_LV, sim.run(GUST_LV))["lateral_velocity"] > 0.01
+
+
 # A steady downdraft of 20 % of the weight while the reference dives through the altitude floor.
 DOWNDRAFT = Scenario(
     "downdraft", "steady vertical disturbance", "paper", 8.0, 7, 1.0,
@@ -145,7 +173,8 @@ def test_the_rate_limit_keeps_the_tilt_when_a_tight_velocity_set_goes_infeasible
     """Lateral velocity ±0.3 m/s (the paper's lateral-velocity flight otherwise): its torque QP goes infeasible
     often, and the least-margin relaxation answers at the torque limits.  With the rates kept within
     RATE_LIMIT the tilt barrier holds; without (QS_LV_AUTO = 0), runs of those answers spin the vehicle up and
-    the tilt is lost too (measured: −183 mrad inside against +433 mrad outside)."""
+    the tilt is lost too (measured: −183 mrad inside against +433 mrad outside; +42 once the disturbance margin
+    covered the walk of d)."""
     from dataclasses import replace
     from mavlink_msgs.scenario import load_scenario
     lv = load_scenario("lateral-velocity")
@@ -155,7 +184,7 @@ def test_the_rate_limit_keeps_the_tilt_when_a_tight_velocity_set_goes_infeasible
     assert bs.rate_limit() is not None and any(n.startswith("roll and pitch rates") for n in bs.adjustments())
     assert worst(scn, sim.run(scn))["tilt"] <= 0.0
     assert bs.set_param("QS_LV_AUTO", 0.0) is None and bs.rate_limit() is None
-    assert worst(scn, sim.run(scn, barriers=bs))["tilt"] > 0.05
+    assert worst(scn, sim.run(scn, barriers=bs))["tilt"] > 0.01     # beyond the campaign's 10 mrad judge
 
 
 @pytest.mark.parametrize("kind", ["lateral_position", "lateral_velocity", "tilt"])

@@ -352,6 +352,10 @@ class StateEstimator:
         return ((sq(max(d[0], 0.0)), sq(max(d[1], 0.0)), sq(max(d[2], 0.0))),
                 (sq(max(d[6], 0.0)), sq(max(d[7], 0.0)), sq(max(d[8], 0.0))))
 
+    def dist_walk(self) -> float:
+        """The random walk of d the model assumes now (m/s³/√Hz): GUST_ACCEL_NOISE while gusty."""
+        return GUST_ACCEL_NOISE if self.gusty else DIST_ACCEL_NOISE
+
     def omega_std(self) -> tuple[float, float, float]:
         """1-σ of the body-rate estimate (rad/s)."""
         self._flush()

@@ -75,7 +75,8 @@ class FilterRecord:
 EST_K_DEFAULT = 2.0
 
 
-def estimation_margins(std_pos, std_vel, k: float, std_dist=None, std_omega=None) -> dict[str, tuple[float, ...]]:
+def estimation_margins(std_pos, std_vel, k: float, std_dist=None, std_omega=None,
+                       dist_walk: float | None = None) -> dict[str, tuple[float, ...]]:
     """How far inside its limits each barrier is enforced to cover the estimate's error: k·σ of the
     constrained states (the filter sees the estimate; the safety claim is on the truth); under
     "disturbance", k·σ of the external acceleration's estimate (m/s², world), which every barrier's
@@ -92,7 +93,20 @@ def estimation_margins(std_pos, std_vel, k: float, std_dist=None, std_omega=None
         out["disturbance"] = tuple(k * v for v in std_dist)
     if std_omega is not None:
         out["omega"] = tuple(k * v for v in std_omega)
+    if dist_walk is not None and std_dist is not None:
+        out["disturbance_walk"] = (k * dist_walk,)
     return out
+
+
+def horizon_disturbance(dm, walk, poles) -> tuple[float, ...] | None:
+    """The bound on d's error over a barrier's horizon: k·σ_d now, widened by how far d may walk while the
+    ECBF chain acts (k·q_d·√T with T = Σ 1/λ_i, the chain's time constants; q_d the estimator's random walk
+    of d, which is its stated bound on how fast d may change).  The chain assumes ḋ = 0; a gust does not."""
+    if dm is None or not walk:
+        return dm
+    T = sum(1.0 / lam for lam in poles)
+    w2 = walk[0] * walk[0] * T
+    return tuple(math.sqrt(e * e + w2) for e in dm)
 
 
 def _tightened(b, margins):
@@ -140,7 +154,9 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     alt = barriers.active(ALTITUDE_KINDS)
     s_alt = _turned(state, 0.5 * hold) if hold > 0.0 and alt else state
     dm = margins.get("disturbance") if margins else None
-    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, s_alt, model, dist_margin=dm) for b in alt]
+    walk = margins.get("disturbance_walk") if margins else None
+    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, s_alt, model,
+                                dist_margin=horizon_disturbance(dm, walk, b.poles)) for b in alt]
     cons = thrust_input_constraints(F_max) + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(alt, alt_c)]
     res_F = qp.solve_projection((F_nom,), cons, backend=backend)
@@ -154,8 +170,8 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     lat = barriers.active(LATERAL_KINDS)
     s_lat = _turned(state, 0.5 * hold) if hold > 0.0 and lat else state
     wm = margins.get("omega") if margins else None
-    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, s_lat, model, F=F_star, dist_margin=dm,
-                                rate_margin=wm) for b in lat]
+    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, s_lat, model, F=F_star,
+                                dist_margin=horizon_disturbance(dm, walk, b.poles), rate_margin=wm) for b in lat]
     in_cons, tau_z = torque_input_constraints(profile, F_star, tau_nom[2])
     cx = cy = 1.0
     if gain != tuple(profile.rate_gain):

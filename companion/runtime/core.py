@@ -564,7 +564,7 @@ class CompanionCore:
         state = self.estimator.state()
         self.filter.observe(state)
         self.filter.margins = estimation_margins(*self.estimator.std(), self.cfg.est_k, state.dist_std,
-                                                 self.estimator.omega_std())
+                                                 self.estimator.omega_std(), self.estimator.dist_walk())
         if not self.engaged:
             return out
         if self.cfg.lockstep_wait > 0 and self._nominal_stamp < t and self.hold is None:

@@ -154,7 +154,8 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
             cmd = nominal_command(est, r_d, v_d, a_d, scn.reference.yaw_at(t), profile.control, model,
                                   profile.actuator.thrust_max)
             if filtered:
-                margins = estimation_margins(*kf.std(), est_k, est.dist_std, kf.omega_std()) if kf else {}
+                margins = estimation_margins(*kf.std(), est_k, est.dist_std, kf.omega_std(),
+                                             kf.dist_walk()) if kf else {}
                 cmd, rec = certify(est, cmd, barriers, profile, model, margins=margins, hold=1.0 / v.rate_hz)
                 res.steps += 1
                 res.intervened += rec.intervened
