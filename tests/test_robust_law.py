@@ -117,6 +117,29 @@ def test_the_estimator_switches_to_its_gust_model_in_gusts_only():
     assert gusty_share(0.1 * PAPER.frame.mass * PAPER.frame.gravity) > 0.8
 
 
+# Campaign flight 14 (seed 1): px4-sih-quadx, a lateral velocity set of ±1.43 × ±1.96 m/s (r = 4) and tilt,
+# wind 3 % of the weight with gusts of 0.28 N (σ, τ 2.9 s), noise ×0.76.  Its velocity innovations stay inside
+# the telemetry noise: the NIS never switched the gust model on, d̂ lagged the gust by 0.2 m/s².
+GUST_QUIET = Scenario(
+    "quiet-gust", "campaign seed 1, flight 14", "px4-sih-quadx", 10.0, 1880808240, 0.7582860728183562,
+    Initial((0.0, 0.0, -4.012599850205289), (-0.004300465852496002, 0.422771486410676, -0.04068392342289229)),
+    Reference((5.5090019160807175, 5.873779557419068, 2.0125998502052895),
+              (0.84452862634273, 0.5186821443064075, 0.4772290551220322), (0.0, 0.0, -4.012599850205289), 0.0),
+    (BarrierConfig("lateral_velocity", (0.0, 0.0), (1.4253131644325618, 1.962107284598729), 4,
+                   (7.66825652830713,) * 3),
+     BarrierConfig("tilt", (0.0,), (0.7257960308904438,), 4, (10.952879183644411,) * 2)),
+    wind=Wind((-0.2085147849956802, 0.1775583966387979, 0.0), 0.2756424580676788, 2.9295106908218638))
+
+
+def test_a_gust_the_innovations_miss_is_seen_in_the_disturbance_estimate(monkeypatch):
+    """The calm model's d̂ moving by more than GUST_MOVE (0.5 s averages, over 1 s) switches the gust model on
+    where the NIS stays quiet; without that the truth leaves the velocity set (measured −34 against +72 mm/s)."""
+    from companion.law import estimator
+    assert worst(GUST_QUIET, sim.run(GUST_QUIET))["lateral_velocity"] <= 0.005
+    monkeypatch.setattr(estimator, "GUST_MOVE", math.inf)
+    assert worst(GUST_QUIET, sim.run(GUST_QUIET))["lateral_velocity"] > 0.05
+
+
 # Campaign flight 82 (seed 1): paper profile, a lateral velocity set of ±1.68 × ±2.74 m/s (r = 8, poles 14.5 /s)
 # and an altitude set, wind 17 % of the weight with gusts of 0.11 N (σ, τ 2.5 s) at almost no noise (×0.04).
 # The Kalman filter's d lagged a gust by up to 0.2 m/s² while its σ said 0.008: the chain assumes ḋ = 0.

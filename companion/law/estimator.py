@@ -159,8 +159,8 @@ DIST_ACCEL_NOISE = 0.01  # m/s³ /√Hz, random walk of d while the air is calm
 # near-calm flight; 0.01 → paper's four ≤ +0.1 mm, gusty flights −104 … +5.3 mm; 0.03 → +27 mm.  So 0.01 while
 # calm, and the random walk is switched to GUST_ACCEL_NOISE
 # while the velocity innovations say the model misses something (their normalised square, averaged over
-# GUST_TAU, above GUST_ENTER per component) or the estimate of d itself keeps moving (its spread over the last
-# GUST_HOLD s above GUST_SPREAD); calm otherwise.
+# GUST_TAU, above GUST_ENTER per component) or the estimate of d itself moves (GUST_MOVE, below), and back
+# once d has been steady for GUST_HOLD (GUST_EXIT).
 # m/s³ /√Hz.  An Ornstein–Uhlenbeck gust of 1-σ s and correlation time τ changes at 2s²/τ (PSD): the envelope's
 # 0.24 m/s² over 2.5 s is 0.2; measured on eight gusty campaign flights, 0.1 → 0.3 → 1.0: worst lateral velocity
 # +26.6 → +15.4 → −1.2 mm/s on one, but 1.0 let another (rotors) go infeasible for 344 steps (+1.2 m); 0.3 the best.
@@ -168,7 +168,35 @@ GUST_ACCEL_NOISE = 0.3
 GUST_TAU = 0.2           # s, averaging of the normalised innovation squared
 GUST_ENTER = 2.0         # x its expected value (1 per component)
 GUST_HOLD = 2.0          # s: gusty until d has been steady this long
-GUST_SPREAD = 0.05       # m/s², per axis: d steadier than this is a steady wind
+# A gust whose velocity innovations stay inside the telemetry noise leaves the NIS quiet (measured: campaign flight
+# 14, px4-sih-quadx, gusts 0.28 N σ at noise ×0.76: d̂ lagged by 0.2 m/s² with σ_d 0.008, the switch never
+# fired, the truth left a lateral velocity set by +72 mm/s), but the calm model's d̂ still moves.  So calm also
+# turns gusty when d̂'s 0.5 s averages (GUST_AVG_N samples at 10 Hz) spread by more than GUST_MOVE over the last
+# GUST_MOVE_N of them, once σ_d has converged below GUST_MOVE_SIGMA over that window (d̂'s first convergence is
+# not a gust); gusty turns calm again when the averages over GUST_HOLD spread by less than GUST_EXIT (the gusty
+# model's own d̂ moves ~0.05–0.09 at hover in calm air).  Hover, paper profile, share of time gusty: calm air and
+# a steady 20 % wind 0.00 (GUST_MOVE 0.025: 0.08), gusts of 2 % of the weight 0.95 (NIS alone: 0.89).  On the
+# 100 flights of ``campaign --n 100 --seed 1``: 51 → 61 held, none lost (GUST_MOVE 0.02: 64, but false gusts
+# in calm air; GUST_EXIT 0.15: 59).
+GUST_MOVE = 0.03          # m/s², per axis
+GUST_MOVE_N = 6           # averages: the last 1 s
+GUST_MOVE_SIGMA = 0.03    # m/s²
+GUST_EXIT = 0.1           # m/s², per axis
+GUST_AVG_N = 5
+
+
+def _moved(hist) -> float:
+    """How far d has moved over ``hist`` (10 Hz samples): the spread of its 0.5 s averages, largest axis."""
+    n = len(hist)
+    if n < GUST_AVG_N:
+        return 0.0
+    out = 0.0
+    for i in range(3):
+        avg = [sum(h[1][i] for h in hist[j:j + GUST_AVG_N]) / GUST_AVG_N for j in range(n - GUST_AVG_N + 1)]
+        out = max(out, max(avg) - min(avg))
+    return out
+
+
 DIST_ANG_NOISE = 1e-5     # rad/s³ /√Hz, random walk of δ
 KINEMATIC_NOISE = 1e-4     # on the pure integrators r, η (rounding; their models are exact)
 # While the vehicle is not following our commands (not yet in OFFBOARD, disarmed, on the ground under its own
@@ -503,13 +531,18 @@ class StateEstimator:
         self._nis_t = t
         hist = self._d_hist
         if not hist or t - hist[-1][0] >= 0.1:          # d sampled at 10 Hz: its spread over GUST_HOLD
-            hist.append((t, (float(self._xv[12]), float(self._xv[13]), float(self._xv[14]))))
+            P = self.kf.P
+            hist.append((t, (float(self._xv[12]), float(self._xv[13]), float(self._xv[14])),
+                         max(P[12, 12], P[13, 13], P[14, 14])))
             while hist[0][0] < t - GUST_HOLD:
                 hist.pop(0)
             if self.gusty and self._nis <= GUST_ENTER and hist[0][0] <= t - 0.9 * GUST_HOLD:
-                spread = max(max(h[1][i] for h in hist) - min(h[1][i] for h in hist) for i in range(3))
-                if spread < GUST_SPREAD:
+                if _moved(hist) < GUST_EXIT:
                     self.gusty = False
+            elif not self.gusty and len(hist) >= GUST_MOVE_N + GUST_AVG_N - 1:
+                win = hist[-(GUST_MOVE_N + GUST_AVG_N - 1):]
+                if all(h[2] < GUST_MOVE_SIGMA ** 2 for h in win) and _moved(win) > GUST_MOVE:
+                    self.gusty = True
         if self._nis > GUST_ENTER:
             self.gusty = True
 
