@@ -119,9 +119,10 @@ def test_the_estimator_switches_to_its_gust_model_in_gusts_only():
 
 # Campaign flight 14 (seed 1): px4-sih-quadx, a lateral velocity set of ±1.43 × ±1.96 m/s (r = 4) and tilt,
 # wind 3 % of the weight with gusts of 0.28 N (σ, τ 2.9 s), noise ×0.76.  Its velocity innovations stay inside
-# the telemetry noise: the NIS never switched the gust model on, d̂ lagged the gust by 0.2 m/s².
+# the telemetry noise: the NIS never switched the gust model on, d̂ lagged the gust by 0.2 m/s².  Its first 4 s
+# (the campaign's 10 s: the same worst excess, with and without).
 GUST_QUIET = Scenario(
-    "quiet-gust", "campaign seed 1, flight 14", "px4-sih-quadx", 10.0, 1880808240, 0.7582860728183562,
+    "quiet-gust", "campaign seed 1, flight 14", "px4-sih-quadx", 4.0, 1880808240, 0.7582860728183562,
     Initial((0.0, 0.0, -4.012599850205289), (-0.004300465852496002, 0.422771486410676, -0.04068392342289229)),
     Reference((5.5090019160807175, 5.873779557419068, 2.0125998502052895),
               (0.84452862634273, 0.5186821443064075, 0.4772290551220322), (0.0, 0.0, -4.012599850205289), 0.0),
@@ -141,10 +142,11 @@ def test_a_gust_the_innovations_miss_is_seen_in_the_disturbance_estimate(monkeyp
 
 
 # Campaign flight 82 (seed 1): paper profile, a lateral velocity set of ±1.68 × ±2.74 m/s (r = 8, poles 14.5 /s)
-# and an altitude set, wind 17 % of the weight with gusts of 0.11 N (σ, τ 2.5 s) at almost no noise (×0.04).
+# and an altitude set, wind 17 % of the weight with gusts of 0.11 N (σ, τ 2.5 s) at almost no noise (×0.04);
+# its first 4 s (the campaign's 10 s: the same worst excess, with and without).
 # The Kalman filter's d lagged a gust by up to 0.2 m/s² while its σ said 0.008: the chain assumes ḋ = 0.
 GUST_LV = Scenario(
-    "gust-lateral-velocity", "campaign seed 1, flight 82", "paper", 10.0, 1967035087, 0.040365241511229,
+    "gust-lateral-velocity", "campaign seed 1, flight 82", "paper", 4.0, 1967035087, 0.040365241511229,
     Initial((0.0, 0.0, -6.841251254541894), (0.8090161837168859, -0.109552195974362, -0.096142326149683)),
     Reference((2.6351749986543376, 2.532429384442911, 3.457531335151921),
               (0.9476113845897407, 0.4361932286828145, 0.5677881967996126), (0.0, 0.0, -7.838609493081768),
