@@ -182,21 +182,7 @@ GUST_MOVE = 0.03          # m/s², per axis
 GUST_MOVE_N = 6           # averages: the last 1 s
 GUST_MOVE_SIGMA = 0.03    # m/s²
 GUST_EXIT = 0.1           # m/s², per axis
-GUST_AVG_N = 5
-
-
-def _moved(hist) -> float:
-    """How far d has moved over ``hist`` (10 Hz samples): the spread of its 0.5 s averages, largest axis."""
-    n = len(hist)
-    if n < GUST_AVG_N:
-        return 0.0
-    out = 0.0
-    for i in range(3):
-        avg = [sum(h[1][i] for h in hist[j:j + GUST_AVG_N]) / GUST_AVG_N for j in range(n - GUST_AVG_N + 1)]
-        out = max(out, max(avg) - min(avg))
-    return out
-
-
+GUST_AVG_N = 5            # 10 Hz samples: 0.5 s averages
 DIST_ANG_NOISE = 1e-5     # rad/s³ /√Hz, random walk of δ
 KINEMATIC_NOISE = 1e-4     # on the pure integrators r, η (rounding; their models are exact)
 # While the vehicle is not following our commands (not yet in OFFBOARD, disarmed, on the ground under its own
@@ -221,6 +207,18 @@ _JR = np.array([3, 3, 4, 4, 5, 5, 3, 4, 5, 3, 5, 6, 6, 6, 7, 7, 7, 8, 8])
 _JC = np.array([10, 11, 10, 11, 10, 11, 3, 3, 3, 4, 4, 3, 4, 5, 3, 4, 5, 3, 4])
 _JFLAT = _JR * N + _JC        # the same entries in the flattened (C-order) A
 _H_CACHE_MAX = 64             # distinct sub-step lengths remembered (ms timestamps give a handful)
+
+
+def _moved(hist) -> float:
+    """How far d has moved over ``hist`` (10 Hz samples): the spread of its 0.5 s averages, largest axis."""
+    n = len(hist)
+    if n < GUST_AVG_N:
+        return 0.0
+    out = 0.0
+    for i in range(3):
+        avg = [sum(h[1][i] for h in hist[j:j + GUST_AVG_N]) / GUST_AVG_N for j in range(n - GUST_AVG_N + 1)]
+        out = max(out, max(avg) - min(avg))
+    return out
 
 
 @dataclass(frozen=True)
@@ -531,9 +529,8 @@ class StateEstimator:
         self._nis_t = t
         hist = self._d_hist
         if not hist or t - hist[-1][0] >= 0.1:          # d sampled at 10 Hz: its spread over GUST_HOLD
-            P = self.kf.P
             hist.append((t, (float(self._xv[12]), float(self._xv[13]), float(self._xv[14])),
-                         max(P[12, 12], P[13, 13], P[14, 14])))
+                         float(self.kf.P.diagonal()[DAC].max())))
             while hist[0][0] < t - GUST_HOLD:
                 hist.pop(0)
             if self.gusty and self._nis <= GUST_ENTER and hist[0][0] <= t - 0.9 * GUST_HOLD:
