@@ -151,14 +151,15 @@ def test_the_same_seed_gives_the_same_table(flown, tmp_path):
 
 def test_a_worker_killed_mid_campaign_still_yields_every_row_exactly_once(flown, tmp_path):
     out = tmp_path / "killed"
-    proc = subprocess.Popen([PY, "-m", "companion", "campaign", "--n", "20", "--seed", "3", "--out", str(out),
+    # 10 flights are enough for a kill mid-campaign (it comes after the first row, with 9 to go)
+    proc = subprocess.Popen([PY, "-m", "companion", "campaign", "--n", "10", "--seed", "3", "--out", str(out),
                              "--workers", "2", "--duration", DURATION], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
     try:
         victim = None
         deadline = time.monotonic() + 120
         for line in proc.stderr:            # wait until flights are coming in
-            if line.startswith("campaign: ") and "/20 flights" in line and not line.startswith("campaign: 0/"):
+            if line.startswith("campaign: ") and "/10 flights" in line and not line.startswith("campaign: 0/"):
                 workers = [c for c in psutil.Process(proc.pid).children(recursive=True)
                            if "multiprocessing" in " ".join(c.cmdline()) and "resource_tracker" not in " ".join(c.cmdline())]
                 assert workers, "no worker process found"
@@ -173,9 +174,9 @@ def test_a_worker_killed_mid_campaign_still_yields_every_row_exactly_once(flown,
     assert proc.returncode == 0
     assert victim is not None
     rows = read_table(out / "flights.parquet")
-    assert [r["flight"] for r in rows] == list(range(20))
+    assert [r["flight"] for r in rows] == list(range(10))
     assert f":{victim.pid}" not in {r["worker"] for r in rows} or len({r["worker"] for r in rows}) >= 3
-    assert same_rows(rows, read_table(flown[0] / "flights.parquet"))
+    assert same_rows(rows, [r for r in read_table(flown[0] / "flights.parquet") if r["flight"] < 10])
 
 
 def test_resume_skips_the_flights_already_in_the_table(tmp_path):

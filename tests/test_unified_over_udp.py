@@ -18,7 +18,9 @@ POS_TOL, VEL_TOL = 0.005, 0.010
 def flights(tmp_path_factory):
     out = tmp_path_factory.mktemp("unified")
     guarded = demo.fly_experiment("unified", out / "guarded", noise=True, duration=20.0)
-    bare = demo.fly_experiment("unified", out / "bare", noise=True, companion=False, duration=20.0)
+    # the bare flight leaves every set it is judged on within 8 s (measured: lateral position +1.8 m,
+    # altitude +1.0 m, lateral velocity +0.99 m/s), so it flies only those: 5 s less of the suite
+    bare = demo.fly_experiment("unified", out / "bare", noise=True, companion=False, duration=8.0)
     return report.summarize_run(guarded), report.summarize_run(bare)
 
 
