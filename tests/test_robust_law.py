@@ -170,6 +170,43 @@ def test_the_disturbance_margin_covers_how_far_d_may_walk_over_the_chain(monkeyp
     assert worst(GUST_LV, sim.run(GUST_LV))["lateral_velocity"] > 0.01
 
 
+# Campaign flight 87 (seed 1): paper profile, a lateral position set (r = 8, offset centre) and a lateral velocity
+# set of ±2.59 × ±0.98 m/s (r = 6, poles 14.8 /s), wind 15 % of the weight; its first 4 s.  Once the velocity
+# set's chain went negative, the fixed order (position before velocity) kept the position row exact — though
+# every value of its chain was positive — at the cost of the velocity set, which the truth then left by 1.2 m/s.
+CROSSED = Scenario(
+    "crossed-limits", "campaign seed 1, flight 87", "paper", 4.0, 1688652793, 0.37412599939340246,
+    Initial((1.6090920368146548, 3.9724686506919387, -3.3598075320194525),
+            (-0.9202954880775474, -0.3991691334956712, 0.06870394628733924)),
+    Reference((0.9882366464385367, 2.9247051228468224, 1.3598075320194525),
+              (0.31548330782113976, 0.6323798567046673, 0.6699379288718701),
+              (1.325427632536397, 2.9603497347302694, -3.3598075320194525), 0.0),
+    (BarrierConfig("lateral_position", (1.325427632536397, 2.9603497347302694),
+                   (1.8719322476243254, 2.252345443231487), 8, (3.7962988753703204,) * 4),
+     BarrierConfig("lateral_velocity", (0.0, 0.0), (2.5867870228884606, 0.9805635979122014), 6,
+                   (14.77162609033287,) * 3)),
+    wind=Wind((0.20770377592356776, 0.6467076323225589, 0.0), 0.012271432149453376, 2.2310199108867703))
+
+
+def test_a_barrier_outside_its_invariant_set_is_restored_before_one_inside(monkeypatch):
+    """While a position or velocity barrier's chain has a value < 0 it is restored first and those with every
+    value ≥ 0 give way; with the kinds' fixed order the truth leaves the velocity set (measured −8.6 against
+    +1,184 mm/s)."""
+    from companion.law import safety_filter
+    from companion.law.config import PRIORITY
+    inside, outside = (0.5, 1.0, 2.0), (0.5, -0.1, 2.0)
+    # nothing outside: the kinds' own order; tilt keeps its class whatever the others do
+    assert safety_filter._priority("lateral_velocity", inside, [inside, inside]) == PRIORITY["lateral_velocity"]
+    assert safety_filter._priority("tilt", outside, [inside, outside]) == PRIORITY["tilt"]
+    # the velocity barrier outside and the position barrier inside: velocity first, position gives way
+    assert safety_filter._priority("lateral_velocity", outside, [inside, outside]) < \
+        safety_filter._priority("lateral_position", inside, [inside, outside])
+    held = worst(CROSSED, sim.run(CROSSED))
+    assert held["lateral_velocity"] <= 0.005 and held["lateral_position"] <= 0.005, held
+    monkeypatch.setattr(safety_filter, "_priority", lambda kind, chain, chains: PRIORITY[kind])
+    assert worst(CROSSED, sim.run(CROSSED))["lateral_velocity"] > 0.1
+
+
 # A steady downdraft of 20 % of the weight while the reference dives through the altitude floor.
 DOWNDRAFT = Scenario(
     "downdraft", "steady vertical disturbance", "paper", 8.0, 7, 1.0,

@@ -13,8 +13,9 @@ The nominal torque M̂ comes from the nominal rates through the profile's rate-l
 goes back to the rate request that produces it (:mod:`companion.law.bridge`).  The yaw rate passes.
 
 Infeasibility (paper §VI) never forwards the nominal: :func:`companion.law.qp.solve_projection`
-relaxes barriers lowest priority first (velocity, then position, then tilt) with heavily
-penalised slacks, keeping the actuator limits hard; every such step is flagged in the record.
+relaxes barriers lowest priority first (velocity, then position, then tilt; a lateral barrier outside its
+invariant set before those inside it, :func:`_priority`) by their least common margin, keeping the actuator
+limits hard; every such step is flagged in the record.
 
 :class:`SafetyFilter` adds the little state a running loop needs: the newest nominal (held
 until the next one arrives, dropped as stale after a bound, design §5) and counters.
@@ -157,6 +158,7 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     walk = margins.get("disturbance_walk") if margins else None
     alt_c = [barrier_constraint(_tightened(b, margins), b.poles, s_alt, model,
                                 dist_margin=horizon_disturbance(dm, walk, b.poles)) for b in alt]
+    chains = [c.chain for c in alt_c]
     cons = thrust_input_constraints(F_max) + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(alt, alt_c)]
     res_F = qp.solve_projection((F_nom,), cons, backend=backend)
@@ -180,8 +182,10 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
         in_cons = [qp.LinearConstraint((c.a[0] / cx, c.a[1] / cy), c.b, c.priority, c.name) for c in in_cons]
     # The rate requests the safe torques map to must be ones the vehicle accepts: constraints, not a clip.
     in_cons = list(in_cons) + rate_limit_constraints(state.omega, model.inertia, gain)
+    chains = [c.chain for b, c in zip(lat, lat_c) if b.cfg.kind != "tilt"]
     cons_M = in_cons + [
-        qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(lat, lat_c)]
+        qp.LinearConstraint(c.a, c.b, _priority(b.cfg.kind, c.chain, chains), b.cfg.kind)
+        for b, c in zip(lat, lat_c)]
     w_max = barriers.rate_limit() if lat else None
     if w_max is not None:
         cons_M.append(rate_constraint(state, model, w_max, RATE_POLE, (cx, cy)))
@@ -213,6 +217,19 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     rec = FilterRecord(state.t, (F_nom, tau_nom[0], tau_nom[1]), (F_star, M[0], M[1]), tuple(reports),
                        res_F.status, res_M.status, intervened, solve_time, overshoot)
     return safe, rec
+
+
+RESTORE_PRIORITY = 2       # the position barriers' class (PRIORITY): a barrier being restored ranks with them
+
+
+def _priority(kind, chain, chains) -> int:
+    """The infeasibility policy's class of a position or velocity barrier: while any of them is outside its
+    invariant set (a chain value < 0), those outside are restored first (RESTORE_PRIORITY) and those inside
+    give way (one inside has slack in every h_k, so its ECBF row given up for a step only slows it); the
+    kinds' own order (PRIORITY) otherwise.  Tilt keeps its class."""
+    if kind == "tilt" or all(min(c) >= 0.0 for c in chains):
+        return PRIORITY[kind]
+    return RESTORE_PRIORITY if min(chain) < 0.0 else RESTORE_PRIORITY + 1
 
 
 def rate_constraint(state: VehicleState, model: Model, w_max: float, pole: float,
