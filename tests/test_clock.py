@@ -59,12 +59,16 @@ def test_the_estimate_predicted_to_the_act_time_is_the_state_the_command_acts_on
     """Plant vehicle, noise-free, a new random rate command every tick that acts 3 ms after the tick (a
     real-time loop's latency), the estimator told so: the estimate predicted to the act time matches the
     truth there (what the command is certified on), the tick's estimate does not."""
+    from companion.law import estimator
     from companion.law.estimator import StateEstimator
     from mavlink_msgs.messages import AttitudeTarget
     from plant import dynamics
     from plant.vehicle import Vehicle
 
     prof = load_profile("paper")
+    # The calm model from the start (its measured figures below): the gust model's walk would absorb the act-time
+    # error into d̂, which is the error this test is about.
+    monkeypatch.setattr(estimator, "START_GUSTY", False)
     v = Vehicle(prof, dynamics.State(0.0, 0.0, -3.0, 0.5, 0.0, 0.0), physics_hz=1000.0, rate_hz=250.0,
                 noise_scale=0.0)
     kf = StateEstimator(prof, noise_scale=0.0)
@@ -90,18 +94,22 @@ def test_the_estimate_predicted_to_the_act_time_is_the_state_the_command_acts_on
     assert sorted(err_tick)[len(err_tick) // 2] > 10 * sorted(err_pred)[len(err_pred) // 2]
 
 
-def test_an_uncertain_act_time_is_in_the_covariance_not_in_the_error():
+def test_an_uncertain_act_time_is_in_the_covariance_not_in_the_error(monkeypatch):
     """Plant vehicle with telemetry noise, a command every tick whose rates change like a noisy filter's
     (±0.15 rad/s a tick), acting 1–3 ms after the tick on the plant's 1 ms physics grid, while the estimator
     is told a time up to ±0.5 ms off (the clock's error).  Taken as exact, that error left the velocity
     estimate several times worse (measured in real time: 18 against 1.5 mm/s RMS); with act_sigma each switch
     widens the rates' covariance by Kω·ΔΩ·σ and the estimate stays close to lockstep's."""
+    from companion.law import estimator
     from companion.law.estimator import StateEstimator
     from mavlink_msgs.messages import AttitudeTarget
     from plant import dynamics
     from plant.vehicle import Vehicle
 
     prof = load_profile("paper")
+    # The calm model from the start (its measured figures below): the gust model's walk would absorb the act-time
+    # error into d̂, which is the error this test is about.
+    monkeypatch.setattr(estimator, "START_GUSTY", False)
 
     def vel_rms(act_sigma: float, told_error: float = 5e-4) -> float:
         v = Vehicle(prof, dynamics.State(0.0, 0.0, -30.0), physics_hz=1000.0, rate_hz=250.0, seed=7)

@@ -87,34 +87,36 @@ def test_gusts_are_followed_and_held_against():
 
 
 def test_the_estimator_switches_to_its_gust_model_in_gusts_only():
-    """Fed the plant's noisy telemetry at hover: calm air keeps the calm model; gusts of 10 % of the weight
-    switch it within a second."""
+    """Fed the plant's noisy telemetry at hover: unknown air starts gusty; calm air shows itself calm within
+    2.5 s and keeps the calm model; gusts of 10 % of the weight keep the gust model."""
     from mavlink_msgs.messages import AttitudeTarget
     from plant import dynamics
     from plant.vehicle import Vehicle
     from plant.wind import Wind as PlantWind
 
-    def gusty_share(gust: float) -> float:
+    def gusty(gust: float) -> list[bool]:
+        """The gust model's state at each 250 Hz tick of a 6 s hover."""
         v = Vehicle(PAPER, dynamics.State(0.0, 0.0, -30.0), physics_hz=1000.0, rate_hz=250.0, seed=3,
                     wind=PlantWind((0.0, 0.0, 0.0), gust, 1.0, seed=4))
         kf = StateEstimator(PAPER)
         thrust = PAPER.hover_thrust
         F = PAPER.thrust_curve.to_newtons(thrust, PAPER.actuator.thrust_max)
-        n = g = 0
-        for k in range(1000):
+        out = []
+        for _ in range(1500):
             m = v.sensors.measure(v.state)
             kf.update_position(v.t, m.position, m.velocity)
             kf.update_attitude(v.t, m.euler, m.rates)
-            if k > 250:
-                n += 1
-                g += kf.gusty
+            out.append(kf.gusty)
             rates = (-2.0 * m.euler[0], -2.0 * m.euler[1], 0.0)
             v.autopilot.accept_setpoint(AttitudeTarget.rates_thrust(*rates, thrust, time_boot_ms=v.time_ms), v.t)
             kf.command_sent(F, rates)
             v.advance_tick()
-        return g / n
-    assert gusty_share(0.0) < 0.05
-    assert gusty_share(0.1 * PAPER.frame.mass * PAPER.frame.gravity) > 0.8
+        return out
+    calm = gusty(0.0)
+    assert all(calm[:125])                          # the first 0.5 s: the air is not known yet
+    assert sum(calm[625:]) / len(calm[625:]) < 0.05
+    gusts = gusty(0.1 * PAPER.frame.mass * PAPER.frame.gravity)
+    assert sum(gusts[250:]) / len(gusts[250:]) > 0.8
 
 
 # Campaign flight 14 (seed 1): px4-sih-quadx, a lateral velocity set of ±1.43 × ±1.96 m/s (r = 4) and tilt,
@@ -134,11 +136,40 @@ GUST_QUIET = Scenario(
 
 def test_a_gust_the_innovations_miss_is_seen_in_the_disturbance_estimate(monkeypatch):
     """The calm model's d̂ moving by more than GUST_MOVE (0.5 s averages, over 1 s) switches the gust model on
-    where the NIS stays quiet; without that the truth leaves the velocity set (measured −34 against +72 mm/s)."""
+    where the NIS stays quiet; without that the truth leaves the velocity set (measured −34 against +72 mm/s).
+    Both flights start in the calm model (START_GUSTY off), so the trigger alone decides."""
     from companion.law import estimator
+    monkeypatch.setattr(estimator, "START_GUSTY", False)
     assert worst(GUST_QUIET, sim.run(GUST_QUIET))["lateral_velocity"] <= 0.005
     monkeypatch.setattr(estimator, "GUST_MOVE", math.inf)
     assert worst(GUST_QUIET, sim.run(GUST_QUIET))["lateral_velocity"] > 0.05
+
+
+# Campaign flight 78 (seed 1): px4-sih-quadx, an altitude velocity set of ±0.61 m/s and a lateral one of ±1.21 m/s
+# (r = 2, poles 10.7 /s), wind 3 % of the weight with gusts of 0.37 N (σ, τ 1.3 s); its first 2.5 s.  Started in
+# the calm model, the margins trusted a d̂ still being learnt, and the first gust took the truth out of both sets
+# before the movement trigger (which needs σ_d converged and 1 s of d̂) could fire.
+EARLY_GUST = Scenario(
+    "early-gust", "campaign seed 1, flight 78", "px4-sih-quadx", 2.5, 346321332, 0.9884003419955703,
+    Initial((0.0, 0.0, -4.550993668548246), (0.4156066904917957, -0.07573342923016643, -0.25235895018976157)),
+    Reference((1.0078662980933033, 1.2334925444656282, 2.5509936685482466),
+              (0.5279249321144078, 0.7090110764080598, 0.9817937390039677), (0.0, 0.0, -4.550993668548246),
+              "atan2"),
+    (BarrierConfig("altitude_velocity", (0.0,), (0.6117249850895257,), 4, (3.0679940621391046,)),
+     BarrierConfig("lateral_velocity", (0.0, 0.0), (1.2117704514591077, 1.201226021979967), 2,
+                   (10.732695720190808,) * 3)),
+    wind=Wind((-0.007531832258377005, -0.2930899036003452, 0.0), 0.3695209349665925, 1.3338182929460491))
+
+
+def test_unknown_air_is_gusty_until_shown_calm(monkeypatch):
+    """The estimator starts in its gust model (START_GUSTY); started calm instead, the truth leaves both velocity
+    sets (measured −88 and −103 against +31 and +70 mm/s)."""
+    from companion.law import estimator
+    held = worst(EARLY_GUST, sim.run(EARLY_GUST))
+    assert held["altitude_velocity"] <= 0.005 and held["lateral_velocity"] <= 0.005, held
+    monkeypatch.setattr(estimator, "START_GUSTY", False)
+    left = worst(EARLY_GUST, sim.run(EARLY_GUST))
+    assert left["altitude_velocity"] > 0.01 and left["lateral_velocity"] > 0.03, left
 
 
 # Campaign flight 82 (seed 1): paper profile, a lateral velocity set of ±1.68 × ±2.74 m/s (r = 8, poles 14.5 /s)
@@ -160,7 +191,9 @@ GUST_LV = Scenario(
 def test_the_disturbance_margin_covers_how_far_d_may_walk_over_the_chain(monkeypatch):
     """Each barrier is robust to d's error over its chain's horizon T = Σ 1/λ (k·q_d·√T on top of k·σ_d),
     not only to σ_d now; without the walk the gust takes the truth out of the velocity set."""
+    from companion.law import estimator
     from companion.law.safety_filter import horizon_disturbance
+    monkeypatch.setattr(estimator, "START_GUSTY", False)   # measured from the calm model, walk on and off
     assert horizon_disturbance((0.3, 0.4), (0.0,), (2.0,)) == (0.3, 0.4)
     # T = 1/2 + 1/4 = 0.75 s, q = 0.2: √(0.3² + 0.2²·0.75) exactly
     assert horizon_disturbance((0.3,), (0.2,), (2.0, 4.0))[0] == pytest.approx(math.sqrt(0.09 + 0.03), rel=1e-12)

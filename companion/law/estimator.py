@@ -183,6 +183,11 @@ GUST_MOVE_N = 6           # averages: the last 1 s
 GUST_MOVE_SIGMA = 0.03    # m/s²
 GUST_EXIT = 0.1           # m/s², per axis
 GUST_AVG_N = 5            # 10 Hz samples: 0.5 s averages
+# Unknown air is gusty until shown calm (the exit rule above: in calm air after ~2.2 s): how fast d may walk
+# is not known yet, and the calm model's small walk let the margins trust a d̂ still being learnt (campaign
+# flight 64: a gust's vertical part, 0.1 m/s² that d̂ lagged, took the truth out of an altitude set by 0.8 m
+# before the movement trigger could fire; 100 campaign flights 68 -> 77 held).
+START_GUSTY = True
 DIST_ANG_NOISE = 1e-5     # rad/s³ /√Hz, random walk of δ
 KINEMATIC_NOISE = 1e-4     # on the pure integrators r, η (rounding; their models are exact)
 # While the vehicle is not following our commands (not yet in OFFBOARD, disarmed, on the ground under its own
@@ -588,6 +593,7 @@ class StateEstimator:
         self._have = {"pos": False, "att": False}
         self._queue = []
         self._nis_t, self._d_hist = None, []
+        self.gusty = START_GUSTY
         self._forget_history()
 
     def state_at(self, t: float) -> VehicleState:

@@ -273,9 +273,12 @@ def summarize_run(run: Path) -> dict:
          "tracking_rows": len(errs), "missing": missing}
     if records and records.get("t"):
         st = sorted(float(x) for x in records["solve_us"])
+        bad = [float(t) - t0 for t, a, b in zip(records["t"], records["thrust_status"], records["torque_status"])
+               if a != "optimal" or b != "optimal"]
         s.update({"steps": len(st), "intervened_share": sum(x == "1" for x in records["intervened"]) / len(st),
-                  "infeasible_steps": sum(a != "optimal" or b != "optimal"
-                                          for a, b in zip(records["thrust_status"], records["torque_status"])),
+                  "infeasible_steps": len(bad),
+                  # in scenario time, as the entry times: whether any came after the sets were entered
+                  "last_infeasible_t": max(bad) if bad else None,
                   "solve_us_median": statistics.median(st), "solve_us_p99": st[int(0.99 * (len(st) - 1))]})
     else:
         missing.append("no records.csv: intervention share, infeasible steps and solve times cannot be computed")
