@@ -59,16 +59,12 @@ def test_the_estimate_predicted_to_the_act_time_is_the_state_the_command_acts_on
     """Plant vehicle, noise-free, a new random rate command every tick that acts 3 ms after the tick (a
     real-time loop's latency), the estimator told so: the estimate predicted to the act time matches the
     truth there (what the command is certified on), the tick's estimate does not."""
-    from companion.law import estimator
     from companion.law.estimator import StateEstimator
     from mavlink_msgs.messages import AttitudeTarget
     from plant import dynamics
     from plant.vehicle import Vehicle
 
     prof = load_profile("paper")
-    # The calm model from the start (its measured figures below): the gust model's walk would absorb the act-time
-    # error into d̂, which is the error this test is about.
-    monkeypatch.setattr(estimator, "START_GUSTY", False)
     v = Vehicle(prof, dynamics.State(0.0, 0.0, -3.0, 0.5, 0.0, 0.0), physics_hz=1000.0, rate_hz=250.0,
                 noise_scale=0.0)
     kf = StateEstimator(prof, noise_scale=0.0)

@@ -214,10 +214,7 @@ def scenarios(draw):
 # derandomize: the same 12 draws every run.  Random draws made CI flaky: one run found lateral position +
 # velocity at −2.09e-3 against H_TOL −2e-3, the known first-order sampled-data gap (module docstring).
 # No shrinking: one such failure shrank for 8 minutes of CI's 10 (the example it reports is drawn, not minimal).
-@settings(max_examples=12, deadline=None, derandomize=True, database=None,
-          suppress_health_check=[HealthCheck.too_slow], phases=[Phase.explicit, Phase.generate])
-@given(scenarios())
-def test_forward_invariance_under_adversarial_nominal(scn):
+def _invariance(scn):
     """min h ≥ H_TOL on the true state for every active barrier, on every tick until the first
     infeasible step (after one, the state may have left the invariant set and the theory no longer
     applies, so the flight ends there); when it came is printed (pytest -s).
@@ -243,6 +240,25 @@ def test_forward_invariance_under_adversarial_nominal(scn):
     for k, h in f.min_h.items():
         assert h >= H_TOL, (f"{k}: h = {h:.3e} at t = {f.min_h_t[k]:.3f} s while every QP so far was feasible "
                             f"(set {kinds}, seed {seed}, nominal {segs})")
+
+
+_PROPERTY = dict(deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.too_slow],
+                 phases=[Phase.explicit, Phase.generate])
+
+
+# The default suite's form: 6 fixed draws (the 12 it had took 30 s of a suite at its 10-minute budget).
+@settings(max_examples=6, **_PROPERTY)
+@given(scenarios())
+def test_forward_invariance_under_adversarial_nominal(scn):
+    _invariance(scn)
+
+
+# The long form (./scripts/test -m slow): 24 fixed draws.
+@pytest.mark.slow
+@settings(max_examples=24, **_PROPERTY)
+@given(scenarios())
+def test_forward_invariance_under_adversarial_nominal_long(scn):
+    _invariance(scn)
 
 
 # ---------------------------------------------------------------------------------------------- 2. slack
