@@ -282,7 +282,6 @@ class StateEstimator:
                            + [DIST_ACCEL_NOISE ** 2] * 3 + [DIST_ANG_NOISE ** 2] * 3)
         self._Qc_gust = self._Qc.copy()
         self._Qc_gust[DAC, DAC] = np.eye(3) * GUST_ACCEL_NOISE ** 2
-        self.gusty = False              # the disturbance model switched to GUST_ACCEL_NOISE
         self._nis = 0.0                 # averaged normalised velocity innovation squared, per component
         self._nis_t: float | None = None
         self._d_hist: list = []         # (t, d) over the last GUST_HOLD s
@@ -593,7 +592,7 @@ class StateEstimator:
         self._have = {"pos": False, "att": False}
         self._queue = []
         self._nis_t, self._d_hist = None, []
-        self.gusty = START_GUSTY
+        self.gusty = START_GUSTY        # the disturbance model switched to GUST_ACCEL_NOISE
         self._forget_history()
 
     def state_at(self, t: float) -> VehicleState:

@@ -158,7 +158,6 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     walk = margins.get("disturbance_walk") if margins else None
     alt_c = [barrier_constraint(_tightened(b, margins), b.poles, s_alt, model,
                                 dist_margin=horizon_disturbance(dm, walk, b.poles)) for b in alt]
-    chains = [c.chain for c in alt_c]
     cons = thrust_input_constraints(F_max) + [
         qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(alt, alt_c)]
     res_F = qp.solve_projection((F_nom,), cons, backend=backend)
