@@ -314,3 +314,39 @@ def test_the_rate_margin_is_each_rates_worst_case_over_its_interval(kind):
     alt = next(b for b in bs.active() if b.cfg.kind == "altitude_position")
     assert (barrier_constraint(alt.cfg, alt.poles, s, model, rate_margin=eps).b
             == barrier_constraint(alt.cfg, alt.poles, s, model).b)
+
+
+@pytest.mark.parametrize("kind", ["lateral_velocity", "lateral_position", "altitude_combined"])
+def test_the_disturbance_margin_is_the_worst_drop_over_the_box(kind):
+    """b is a polynomial in d (cubic for lateral velocity, quadratic for lateral position, linear for altitude):
+    the margin is its worst drop over |δd_i| ≤ ε_i, checked against a grid over the box, not against the code's
+    own derivative (the first-order bound Σ|∂b/∂d_i|·ε_i missed up to 4× of it on recorded flights)."""
+    import random
+    from companion.law.barriers import RELATIVE_DEGREE, barrier_constraint
+    from mavlink_msgs.attitude import euler_to_rotmat
+    from companion.law.state import Model, VehicleState
+    rng = random.Random(12)
+    model = Model(0.45, 9.81, (0.091, 0.091, 0.182))
+    lateral = kind.startswith("lateral")
+    for _ in range(25):
+        n = 2
+        center = (0.0, 0.0) if lateral else (-3.0, 0.0)
+        cfg = BarrierConfig(kind, center, (rng.uniform(0.3, 2.0), rng.uniform(0.3, 2.0)), rng.choice([2, 4, 6, 8]),
+                            tuple(rng.uniform(2.0, 12.0) for _ in range(RELATIVE_DEGREE[kind])), True)
+        R = euler_to_rotmat(rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-3, 3))
+        st = VehicleState(0.0, (rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-5, -1)),
+                          tuple(rng.uniform(-2, 2) for _ in range(3)), R, tuple(rng.uniform(-3, 3) for _ in range(3)),
+                          tuple(rng.uniform(-1, 1) for _ in range(3)), (0.1,) * 3)
+        eps = (rng.uniform(0.05, 1.0), rng.uniform(0.05, 1.0), rng.uniform(0.05, 1.0))
+        F = 5.0 if lateral else None
+        b0 = barrier_constraint(cfg, None, st, model, F=F).b
+        margin = b0 - barrier_constraint(cfg, None, st, model, F=F, dist_margin=eps).b
+        grid = [i / 10 - 1.0 for i in range(n * 10 + 1)]
+        least = b0
+        for gx in grid:
+            for gy in (grid if lateral else (0.0,)):
+                d = (st.dist[0] + gx * eps[0], st.dist[1] + gy * eps[1], st.dist[2] + (0.0 if lateral else gx * eps[2]))
+                moved = VehicleState(0.0, st.pos, st.vel, st.R, st.omega, d, st.dist_std)
+                least = min(least, barrier_constraint(cfg, None, moved, model, F=F).b)
+        assert b0 - least <= margin * (1 + 1e-9) + 1e-9, (cfg, b0 - least, margin)     # a bound
+        assert margin <= 1.02 * (b0 - least) + 1e-9, (cfg, b0 - least, margin)         # and the least one

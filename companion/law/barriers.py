@@ -299,21 +299,81 @@ def disturbance_margin(cfg: BarrierConfig, state: VehicleState, model: Model, F:
 
 
 def _disturbance_margin(cfg: BarrierConfig, jets, gains: Sequence[float], eps: Sequence[float]) -> float:
-    """disturbance_margin from the barrier's signal jets (None: tilt, which d does not enter)."""
+    """disturbance_margin from the barrier's signal jets (None: tilt, which d does not enter).
+
+    b is a polynomial in d: d_i enters signal s_i's derivative j = 2 − order (the acceleration), so in the series
+    of w_i = (s_i − c_i)/p the coefficient w_j moves by δ/(j!·p), and h^(k) is a polynomial of degree ⌊k/j⌋ in it:
+    b is linear in d for the altitude kinds, quadratic for lateral position (δ = 4, j = 2) and cubic for lateral
+    velocity (δ = 3, j = 1).  The signals are separable (h = 1 − Σ w_i^r), so the worst case over the box
+    |δ_a| ≤ ε_a is, per world axis a, the least value of that axis' polynomial on [−ε_a, ε_a]: exact, from four
+    evaluations of the signal's power series (:func:`_axis_drop`).  The first-order bound Σ|∂b/∂d_i|·ε_i it
+    replaces missed up to 4× of the worst drop of the lateral kinds (recorded flights, a grid over the box)."""
     if jets is None:
         return 0.0
     domain, orders = KINDS[cfg.kind]
     delta = RELATIVE_DEGREE[cfg.kind]
+    fact = _FACT if delta < len(_FACT) else tuple(math.factorial(k) for k in range(delta + 1))
+    if domain == "altitude":
+        e = eps[2]
+        if e <= 0.0:
+            return 0.0
+        # every signal is on the z axis (z and ż in the combined barrier), each linear in d_z
+        total = 0.0
+        for o, c, p, jet in zip(orders, cfg.center, cfg.limit, jets):
+            jet = Jet((jet.derivs[0] - c,) + jet.derivs[1:], jet.drift, jet.gain)
+            sens = _signal_sensitivity(jet, p, cfg.r, 2 - o)
+            total += sum(k * sk for k, sk in zip(gains, sens)) + sens[delta]
+        return abs(total) * e
     total = 0.0
     for i, (o, c, p, jet) in enumerate(zip(orders, cfg.center, cfg.limit, jets)):
-        e = eps[2 if domain == "altitude" else i]
-        if e <= 0.0:
+        e = eps[i]
+        j = 2 - o
+        if e <= 0.0 or j > delta:
             continue
-        jet = Jet((jet.derivs[0] - c,) + jet.derivs[1:], jet.drift, jet.gain)
-        sens = _signal_sensitivity(jet, p, cfg.r, 2 - o)
-        db = sum(k * sk for k, sk in zip(gains, sens)) + sens[delta]
-        total += abs(db) * e
+        total += _axis_drop(jet, c, p, cfg.r, j, delta, gains, fact, e)
     return total
+
+
+def _axis_drop(jet: Jet, c: float, p: float, r: int, j: int, delta: int, gains, fact, e: float) -> float:
+    """max(0, −min over |δ| ≤ e of b_i(δ) − b_i(0)), b_i the part of the ECBF b that signal i makes, with d_i
+    moved by δ: b_i = −Σ_k K_k·k!·(w^r)_k − δ!·(w^r)_δ (the input's part of (w^r)_δ does not move with d).
+    The polynomial (degree ≤ 3) is fitted exactly through δ = ±e, ±e/3 and its least value on the interval
+    is at an end or where its derivative vanishes."""
+    dv = jet.derivs
+    base = [(dv[0] - c) / p] + [(dv[k] / fact[k]) / p for k in range(1, delta)] + [(jet.drift / fact[delta]) / p]
+    zero = (0.0,) * len(jet.gain)
+
+    def b_of(shift: float) -> float:
+        w = list(base)
+        w[j] += shift / (fact[j] * p)
+        wc = _pow((w, zero), r)[0]
+        return -sum(K * fact[k] * wc[k] for k, K in enumerate(gains)) - fact[delta] * wc[delta]
+
+    xs = (-e, -e / 3.0, e / 3.0, e)
+    ys = [b_of(x) for x in xs]
+    b0 = b_of(0.0)
+    # Newton's divided differences, then the monomial coefficients of the cubic through the four points
+    c0, c1, c2, c3 = ys
+    d1 = [(ys[k + 1] - ys[k]) / (xs[k + 1] - xs[k]) for k in range(3)]
+    d2 = [(d1[k + 1] - d1[k]) / (xs[k + 2] - xs[k]) for k in range(2)]
+    d3 = (d2[1] - d2[0]) / (xs[3] - xs[0])
+    x0, x1, x2 = xs[0], xs[1], xs[2]
+    a3 = d3
+    a2 = d2[0] - d3 * (x0 + x1 + x2)
+    a1 = d1[0] - d2[0] * (x0 + x1) + d3 * (x0 * x1 + x0 * x2 + x1 * x2)
+    a0 = ys[0] - a1 * x0 - a2 * x0 * x0 - a3 * x0 ** 3
+    del c0, c1, c2, c3
+    cands = [-e, e]
+    # a1 + 2 a2 x + 3 a3 x² = 0
+    if abs(a3) > 1e-300:
+        disc = 4.0 * a2 * a2 - 12.0 * a3 * a1
+        if disc >= 0.0:
+            sq = math.sqrt(disc)
+            cands += [(-2.0 * a2 + sq) / (6.0 * a3), (-2.0 * a2 - sq) / (6.0 * a3)]
+    elif abs(a2) > 1e-300:
+        cands.append(-a1 / (2.0 * a2))
+    least = min(a0 + x * (a1 + x * (a2 + x * a3)) for x in cands if -e <= x <= e)
+    return max(0.0, b0 - least)
 
 
 # The kinds whose ECBF constraint's b holds the body rates Ω (torque is their input: Ω is one integration
