@@ -10,6 +10,7 @@ Bad profiles, scenarios or options are a clear message on stderr and exit status
 """
 from __future__ import annotations
 
+import os
 import shlex
 import sys
 
@@ -379,6 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     s.add_argument("--quiet", action="store_true", help="no progress line")
+    _add_core_arg(s)
     s.set_defaults(func=cmd_sim)
 
     f = sub.add_parser("fly", help="fly a scenario's reference with the nominal cascade over MAVLink "
@@ -457,6 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --signing-key: drop every unsigned message from the commander")
     r.add_argument("--vehicle-system", type=int, metavar="N",
                    help="the vehicle's MAVLink system id (default: the first autopilot HEARTBEAT's)")
+    _add_core_arg(r)
     r.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demo", help="fly the paper's experiments through plant, companion and pilot over UDP")
@@ -470,6 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --realtime: put `faultproxy` between plant and companion with these options, "
                    "e.g. \"--loss 0.1 --delay 5 --jitter 20 --seed 1\"")
     d.add_argument("--quiet", action="store_true", help="no progress")
+    _add_core_arg(d)
     d.set_defaults(func=cmd_demo)
 
     n = sub.add_parser("netsim", help="real time in virtual time: plant, companion and pilot as their processes run "
@@ -484,6 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     n.add_argument("--cpu-command-ms", type=float, default=0.8,
                    help="modelled compute of a companion turn that makes a safe command (default 0.8 ms)")
+    _add_core_arg(n)
     n.set_defaults(func=cmd_netsim)
 
     c = sub.add_parser("campaign", help="thousands of randomized flights (Dask), judged on the truth by the "
@@ -502,6 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=float, help="s per flight (default: the envelope's)")
     c.add_argument("--flight-timeout", type=float, help="wall s before a flight is a timeout row (default: from its duration)")
     c.add_argument("--quiet", action="store_true", help="no progress")
+    _add_core_arg(c)
     c.set_defaults(func=cmd_campaign)
 
     rp = sub.add_parser("report", help="redraw the figures and summary of a saved run, a directory of runs, "
@@ -533,12 +539,31 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_core_arg(p) -> None:
+    p.add_argument("--core", choices=("auto", "python", "native"), default=None,
+                   help="the safety filter's implementation: native (compiled, companion/native), python (the "
+                        "reference it is tested equal to) or auto (native when built; the default)")
+
+
+def _use_core(core: str | None) -> None:
+    """--core for this process and the ones it starts (QS_CORE); an unbuilt native core is an error here."""
+    if core is None:
+        return
+    from .law.native import select
+    os.environ["QS_CORE"] = core
+    try:
+        select(core)
+    except RuntimeError as e:
+        raise ValueError(str(e)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     # Ctrl-C raises KeyboardInterrupt even when started with SIGINT ignored (the background of a
     # non-interactive shell, as CI and supervisors start processes).
     try:
         signal.signal(signal.SIGINT, signal.default_int_handler)
         args = build_parser().parse_args(argv)
+        _use_core(getattr(args, "core", None))
         return args.func(args)
     except (ProfileError, ValueError) as e:
         print(f"safety-companion: {e}", file=sys.stderr)

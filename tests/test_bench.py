@@ -18,8 +18,11 @@ def test_bench_runs_briefly_and_writes_well_formed_json(tmp_path):
         assert heading in p.stdout
     data = json.loads(out.read_text())
     assert data["machine"]["cpus"] >= 1 and len(data["load_before"]) == 3 and len(data["load_after"]) == 3
-    for stage in ("decode", "kalman", "barriers", "thrust_qp", "torque_qp", "encode", "total", "compute",
-                  "certify", "core_tick", "core_nominal"):
+    from companion.law import native
+    cores = ("python", "native") if native.available() else ("python",)
+    assert "both cores side by side" in p.stdout or not native.available()
+    for stage in ("decode", "kalman", "encode", "core_tick", "core_nominal") + tuple(
+            f"{k}_{c}" for c in cores for k in ("certify", "total", "compute")):
         s = data["stages"][stage]
         assert s["n"] > 0 and 0 < s["median_us"] <= s["p99_us"] <= s["max_us"]
     relays = {(r["relay"], r["rate_hz"]) for r in data["latency"]}

@@ -237,7 +237,8 @@ def test_a_barrier_outside_its_invariant_set_is_restored_before_one_inside(monke
     held = worst(CROSSED, sim.run(CROSSED))
     assert held["lateral_velocity"] <= 0.005 and held["lateral_position"] <= 0.005, held
     monkeypatch.setattr(safety_filter, "_priority", lambda kind, chain, chains: PRIORITY[kind])
-    assert worst(CROSSED, sim.run(CROSSED))["lateral_velocity"] > 0.1
+    # (the python core: the native one has the policy compiled in)
+    assert worst(CROSSED, sim.run(CROSSED, core="python"))["lateral_velocity"] > 0.1
 
 
 # A steady downdraft of 20 % of the weight while the reference dives through the altitude floor.
@@ -258,8 +259,8 @@ def test_the_estimated_disturbance_is_in_the_barriers_drift():
     def blind(state, model, order, degree):
         return real(B.VehicleState(state.t, state.pos, state.vel, state.R, state.omega), model, order, degree)
     B._altitude_jet = blind
-    try:
-        assert worst(DOWNDRAFT, sim.run(DOWNDRAFT))["altitude_position"] > 0.02
+    try:      # (the python core: the patched jet is the reference's)
+        assert worst(DOWNDRAFT, sim.run(DOWNDRAFT, core="python"))["altitude_position"] > 0.02
     finally:
         B._altitude_jet = real
 

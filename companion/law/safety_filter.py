@@ -294,6 +294,7 @@ class SafetyFilter:
     margins: dict = field(default_factory=dict)   # estimation margins, set by the caller each step
     hold: float = 0.0                   # s each command is held (the telemetry period), set by the caller
     counters: FilterCounters = field(default_factory=FilterCounters)
+    core: str | None = None             # "python", "native" or "auto" (None: the process's, native.default_core)
     _nominal: RateCommand | None = None
     _nominal_t: float = float("-inf")
     _state: VehicleState | None = None
@@ -302,6 +303,8 @@ class SafetyFilter:
     def __post_init__(self):
         if self.model is None:
             self.model = Model.from_profile(self.profile)
+        from . import native
+        self.certify = native.select(self.core)     # this function's twin, compiled, when that core runs
 
     def set_nominal(self, cmd: RateCommand, t: float) -> None:
         """A new nominal (the newest wins), to be answered on the next state."""
@@ -326,8 +329,8 @@ class SafetyFilter:
         return self._state
 
     def _step(self) -> tuple[RateCommand, FilterRecord]:
-        safe, rec = certify(self._state, self._nominal, self.barriers, self.profile, self.model, self.backend,
-                            self.margins, self.hold)
+        safe, rec = self.certify(self._state, self._nominal, self.barriers, self.profile, self.model, self.backend,
+                                 self.margins, self.hold)
         c = self.counters
         c.steps += 1
         c.intervened += rec.intervened

@@ -701,7 +701,7 @@ class CompanionCore:
         # same barriers as any other command (the hold must stay inside the set too).
         nom = nominal_command(state, pos, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), yaw, self.profile.control,
                               self.model, self.profile.actuator.thrust_max)
-        safe, rec = certify(state, nom, self.barriers, self.profile, self.model, margins=self.filter.margins,
+        safe, rec = self.filter.certify(state, nom, self.barriers, self.profile, self.model, margins=self.filter.margins,
                             hold=self.filter.hold)
         self.counters.holds += 1
         return out + self._send_safe(safe, rec, state.t, now)

@@ -268,7 +268,9 @@ class RecordLog:
 
 
 def banner(core: CompanionCore, vehicle: str, commander: str, gcs: list[str]) -> str:
-    lines = [f"safety-companion: guarding {core.profile.name!r} ({core.profile.actuator.model} actuators)",
+    from ..law.native import name_of
+    lines = [f"safety-companion: guarding {core.profile.name!r} ({core.profile.actuator.model} actuators), "
+             f"{name_of(core.filter.certify)} core (--core)",
              f"  vehicle   {vehicle}", f"  commander {commander}"]
     lines += [f"  gcs       {g}" for g in gcs]
     act = core.barriers.active()

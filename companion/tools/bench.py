@@ -43,17 +43,16 @@ from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario
 
 from ..law import qp
-from ..law.actuation import torque_input_constraints
-from ..law.barriers import barrier_constraint
-from ..law.bridge import rates_to_torques
-from ..law.config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
+from ..law.config import ALTITUDE_KINDS, LATERAL_KINDS, BarrierSet
 from ..runtime.core import VEHICLE, CompanionCore, CoreConfig
 from ..law.estimator import StateEstimator
 from ..law.nominal import RateCommand, nominal_command
-from ..law.safety_filter import _tightened, certify
+from ..law import native
+from ..law.safety_filter import certify as certify_python
 
 from .bench_options import PARTS
 SCENARIO = "unified"
+HOLD = 1.0 / 250.0       # the recorded flight's telemetry period: certify is timed as the companion calls it
 SEQ_MOD = 4096
 SEQ_SCALE = 2.0 ** -16
 LATE_S = 0.02            # an answer later than this counts as a backlog, not a sustained rate
@@ -170,31 +169,22 @@ def record_flight(steps: int, progress=None) -> Flight:
     return fl
 
 
-def _certify_stages(tk: Tick, profile, model, ns: dict, pc) -> tuple:
-    """certify()'s steps, timed one by one (the same calls in the same order as safety_filter.certify)."""
-    state, nominal, margins = tk.state, tk.nominal_cmd, tk.margins
-    F_max = profile.actuator.thrust_max
-    t0 = pc()
-    alt_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model) for b in tk.alt]
-    t1 = pc()
-    F_nom = min(max(nominal.F, 0.0), F_max)
-    cons = qp.thrust_input_constraints(F_max) + [
-        qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(tk.alt, alt_c)]
-    res_F = qp.solve_projection((F_nom,), cons)
-    t2 = pc()
-    F_star = res_F.u[0]
-    lat_c = [barrier_constraint(_tightened(b, margins), b.poles, state, model, F=F_star) for b in tk.lat]
-    t3 = pc()
-    tau_nom = rates_to_torques((nominal.p, nominal.q, nominal.r), state.omega, model.inertia, profile.rate_gain)
-    in_cons, _ = torque_input_constraints(profile, F_star, tau_nom[2])
-    cons_M = list(in_cons) + [
-        qp.LinearConstraint(c.a, c.b, PRIORITY[b.cfg.kind], b.cfg.kind) for b, c in zip(tk.lat, lat_c)]
-    res_M = qp.solve_projection((tau_nom[0], tau_nom[1]), cons_M)
-    t4 = pc()
-    ns["barriers"].append((t1 - t0) + (t3 - t2))
-    ns["thrust_qp"].append(t2 - t1)
-    ns["torque_qp"].append(t4 - t3)
-    return ((F_nom,), cons, res_F), ((tau_nom[0], tau_nom[1]), cons_M, res_M)
+def _qp_instances(tk: Tick, barriers, profile, model) -> tuple:
+    """The two QPs the reference certify solves on a tick, as (u0, rows, result) — captured from the call itself,
+    not a copy of its body (for part 5's OSQP comparison)."""
+    seen = []
+    orig = qp.solve_projection
+
+    def spy(u0, cons, **kw):
+        res = orig(u0, cons, **kw)
+        seen.append((tuple(u0), list(cons), res))
+        return res
+    qp.solve_projection = spy
+    try:
+        certify_python(tk.state, tk.nominal_cmd, barriers, profile, model, margins=tk.margins, hold=HOLD)
+    finally:
+        qp.solve_projection = orig
+    return seen[0], seen[1]
 
 
 def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple[dict, list]:
@@ -206,7 +196,7 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
     profile, scn = fl.profile, fl.scenario
     core0 = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
     model = core0.model
-    keys = ("decode", "kalman", "barriers", "thrust_qp", "torque_qp", "encode", "certify")
+    keys = ("decode", "kalman", "encode", "certify_python") + (("certify_native",) if native.available() else ())
     ns: dict[str, list[int]] = {k: [] for k in keys}
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
@@ -214,7 +204,7 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
     est = StateEstimator(profile, noise_scale=scn.noise)
     qps = []
     n = len(fl.ticks)
-    # decode, Kalman, barriers + QPs, certify, encode
+    # decode, Kalman, certify (each core, the function a process runs), encode
     for i, tk in enumerate(fl.ticks):
         t0 = pc()
         msgs = []
@@ -234,13 +224,14 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
         ns["kalman"].append(t1 - t0)
         if tk.sent is not None:
             est.command_sent(*tk.sent)
-        inst = _certify_stages(tk, profile, model, ns, pc)
         if i % max(1, n // 500) == 0:
-            qps.append(inst)
-        t0 = pc()
-        safe, _ = certify(tk.state, tk.nominal_cmd, core0.barriers, profile, model, margins=tk.margins)
-        t1 = pc()
-        ns["certify"].append(t1 - t0)
+            qps.append(_qp_instances(tk, core0.barriers, profile, model))
+        for key, fn in (("certify_python", certify_python), ("certify_native", native.certify)):
+            if key in ns:
+                t0 = pc()
+                safe, _ = fn(tk.state, tk.nominal_cmd, core0.barriers, profile, model, margins=tk.margins, hold=HOLD)
+                t1 = pc()
+                ns[key].append(t1 - t0)
         t0 = pc()
         thrust = profile.thrust_curve.to_normalized(safe.F, profile.actuator.thrust_max)
         AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=nom[0].time_boot_ms,
@@ -249,9 +240,10 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
         ns["encode"].append(t1 - t0)
         if progress and i % 1000 == 0:
             progress(0.5 * i / n)
-    ns["total"] = [sum(ns[k][i] for k in ("decode", "kalman", "barriers", "thrust_qp", "torque_qp", "encode"))
-                   for i in range(n)]
-    ns["compute"] = [sum(ns[k][i] for k in ("kalman", "barriers", "thrust_qp", "torque_qp")) for i in range(n)]
+    for c in ("python", "native"):
+        if f"certify_{c}" in ns:
+            ns[f"total_{c}"] = [sum(ns[k][i] for k in ("decode", "kalman", f"certify_{c}", "encode")) for i in range(n)]
+            ns[f"compute_{c}"] = [ns["kalman"][i] + ns[f"certify_{c}"][i] for i in range(n)]
     # The whole core, fed the same (pre-decoded) messages: telemetry tick -> safe; nominal -> safe.
     core = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
     _feed_heartbeat(core, parser, fl.heartbeat)
@@ -282,13 +274,13 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
 
 STAGE_ROWS = (("decode", "decode (pymavlink: one tick's 3 telemetry datagrams + the nominal)"),
               ("kalman", "Kalman update (update_position + update_attitude + state + std)"),
-              ("barriers", "barrier derivatives (every active barrier's ECBF row)"),
-              ("thrust_qp", "thrust QP (exact, with its rows)"),
-              ("torque_qp", "torque QP (exact, with its rows)"),
+              ("certify_python", "certify(), python core (barrier rows + both QPs + policy + record)"),
+              ("certify_native", "certify(), native core (the same, compiled)"),
               ("encode", "encode (the safe SET_ATTITUDE_TARGET)"),
-              ("total", "total of the stages"),
-              ("compute", "compute: Kalman + barriers + both QPs (goal <= 50 us)"),
-              ("certify", "certify() as called (barriers + both QPs + record)"),
+              ("total_python", "total of the stages, python core"),
+              ("total_native", "total of the stages, native core"),
+              ("compute_python", "compute: Kalman + certify, python core"),
+              ("compute_native", "compute: Kalman + certify, native core (goal <= 30 us)"),
               ("core_tick", "CompanionCore: a tick's telemetry -> safe command"),
               ("core_nominal", "CompanionCore: a nominal -> safe command"))
 
@@ -489,9 +481,12 @@ def _violation(cons, u) -> float:
     return worst
 
 
-def bench_osqp(qps: list) -> dict:
+def bench_osqp(all_qps: list) -> dict:
+    """OSQP against the exact solver on the flight's feasible QPs (a relaxed one violates its relaxed rows by
+    design: it is left out of the comparison and counted)."""
     out = {}
     for j, name in ((0, "thrust_qp"), (1, "torque_qp")):
+        qps = [inst for inst in all_qps if inst[j][2].status == "optimal"]
         row = {}
         for label, settings in (("osqp_default", qp.OSQP_DEFAULT), ("osqp_tight", qp.OSQP_TIGHT)):
             ts, viol, dist = [], 0.0, 0.0
@@ -512,6 +507,7 @@ def bench_osqp(qps: list) -> dict:
             viol = max(viol, _violation(cons, r.u))
         row["exact"] = {**_stats(ts), "max_violation": viol, "max_distance_to_exact": 0.0}
         row["instances"] = len(qps)
+        row["relaxed_left_out"] = len(all_qps) - len(qps)
         out[name] = row
     return out
 
@@ -574,7 +570,8 @@ def bench_campaign(n: int, duration: float, workers=(1, 2)) -> dict:
 # 7. Start-up: a companion launched (or restarted) beside a flying vehicle, until its first safe command
 
 
-STARTUP_SCENARIO = "unified"      # every barrier kind the paper flies: the core a user would start
+STARTUP_SCENARIO = "unified"
+HOLD = 1.0 / 250.0       # the recorded flight's telemetry period: certify is timed as the companion calls it      # every barrier kind the paper flies: the core a user would start
 
 
 def bench_startup(runs: int) -> dict:
@@ -683,6 +680,13 @@ def run(args) -> dict:
                 if key in stages:
                     s, c = stages[key], cpu[key]
                     print(f"   {label:70s} {s['median_us']:8.1f} {s['p99_us']:8.1f} {c['median_us']:8.1f} {c['p99_us']:8.1f}")
+            if "certify_native" in stages:
+                r = stages["certify_python"]["median_us"] / stages["certify_native"]["median_us"]
+                out["certify_speedup"] = r
+                print(f"   both cores side by side on the same ticks: certify python/native = {r:.1f}x (medians); "
+                      f"the companion runs the {native.name_of(native.select())} core")
+            else:
+                print(f"   native core: not built ({native.WHY_NOT}); the companion runs the python core")
     if "latency" in parts:
         out["latency"] = []
         print(f"\n2. latency added over loopback, command -> vehicle (µs), {args.seconds:g} s per run")

@@ -29,7 +29,8 @@ from ..law.config import BarrierSet, check_events
 from ..law.estimator import StateEstimator
 from .metrics import barrier_figures, rms, tracking_errors_inside
 from ..law.nominal import nominal_command
-from ..law.safety_filter import EST_K_DEFAULT, certify, estimation_margins
+from ..law.native import select as select_core
+from ..law.safety_filter import EST_K_DEFAULT, estimation_margins
 from ..law.state import Model, VehicleState
 
 
@@ -86,13 +87,16 @@ def _sq_errors(est: VehicleState, truth: VehicleState) -> dict[str, float]:
 def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True, noise: float | None = None,
         estimator: str = "auto", duration: float | None = None, truth_path: str | Path | None = None,
         seed: int | None = None, keep_records: bool = False, progress=None, est_k: float = EST_K_DEFAULT,
-        latency: float = 0.0, predict: bool = True, barriers: BarrierSet | None = None) -> SimResult:
+        latency: float = 0.0, predict: bool = True, barriers: BarrierSet | None = None,
+        core: str | None = None) -> SimResult:
     """Fly ``scn`` in-process; the truth rows come back as columns (and to ``truth_path``).
 
     ``latency`` (s, whole physics steps): each command acts that long after the tick it answers, as in
     real time; with ``predict`` the estimate is predicted to then (the companion's timing model),
     without it the command is certified on the tick's estimate as if it acted at the tick.  ``barriers``: fly
-    with this barrier set (e.g. one whose parameters were changed) instead of the scenario's."""
+    with this barrier set (e.g. one whose parameters were changed) instead of the scenario's.  ``core``: the safety
+    filter's implementation, "python" (the reference), "native" (compiled) or "auto" (None: the process's default,
+    :func:`companion.law.native.default_core`)."""
     profile = profile or load_profile(scn.profile)
     noise = scn.noise if noise is None else noise
     seed = scn.seed if seed is None else seed
@@ -101,6 +105,7 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
     if estimator not in ("kalman", "truth", "raw"):
         raise ValueError(f"estimator must be kalman, truth or raw, got {estimator!r}")
     duration = scn.duration if duration is None else duration
+    certify = select_core(core)
     v = make_vehicle(scn, profile, noise=noise, seed=seed)
     model = Model.from_profile(profile)
     barriers = barriers if barriers is not None else BarrierSet(profile, scn.barriers)

@@ -1,0 +1,136 @@
+//! `companion._native`: quadsafe's compiled hot path (issue 14).  The pure-Rust modules hold the math, each a port
+//! of one Python reference module and tested equal to it (tests/test_native_core.py):
+//!
+//! * `barriers` — companion/law/barriers.py: signal jets, the generic rectellipse barrier, ECBF rows and margins;
+//! * `qp`       — companion/law/qp.py (exact backend): the projections and the infeasibility policy;
+//! * `filter`   — companion/law/safety_filter.py `certify`, with actuation.py's input sets and bridge.py;
+//! * `kalman`   — companion/law/estimator.py's prediction sub-step and measurement update.
+//!
+//! This file is only the PyO3 glue; companion/law/native.py is its Python face.
+mod barriers;
+mod filter;
+mod kalman;
+mod qp;
+
+use pyo3::exceptions::{PyOverflowError, PyValueError};
+use pyo3::prelude::*;
+
+use barriers::{Cfg, Kind, Model, State};
+use filter::{Actuator, Margins, Plan, PlanBarrier};
+use qp::Status;
+
+const KINDS: [&str; 6] = ["altitude_position", "altitude_velocity", "altitude_combined", "lateral_position",
+                          "lateral_velocity", "tilt"];
+
+fn kind_of(name: &str) -> PyResult<Kind> {
+    Ok(match name {
+        "altitude_position" => Kind::AltitudePosition,
+        "altitude_velocity" => Kind::AltitudeVelocity,
+        "altitude_combined" => Kind::AltitudeCombined,
+        "lateral_position" => Kind::LateralPosition,
+        "lateral_velocity" => Kind::LateralVelocity,
+        "tilt" => Kind::Tilt,
+        _ => return Err(PyValueError::new_err(format!("unknown barrier kind {name:?}; expected one of {KINDS:?}"))),
+    })
+}
+
+fn status_str(s: &Status) -> &'static str {
+    s.as_str()
+}
+
+fn two(v: &[f64]) -> [f64; 2] {
+    [v.first().copied().unwrap_or(0.0), v.get(1).copied().unwrap_or(0.0)]
+}
+
+/// The configuration-only part of a step, built once per barrier-set version (see filter::Plan).
+#[pyclass(frozen, module = "companion._native")]
+struct NativePlan {
+    plan: Plan,
+}
+
+#[pymethods]
+impl NativePlan {
+    /// barriers: [(kind, center, limit, r, poles, priority, altitude)] in BarrierSet.active order, altitude first;
+    /// actuator: ("ideal", torque_max) or ("rotors", mixer_inverse (4x4), rotor_thrust_max, sorted yaw row).
+    #[new]
+    #[pyo3(signature = (barriers, thrust_max, actuator, rate_gain, mass, gravity, inertia, w_max, rate_pole,
+                        tilt_priority, a_xy, a_z, max_body_rate, rate_loop_hz))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(barriers: Vec<(String, Vec<f64>, Vec<f64>, u32, Vec<f64>, u32, bool)>, thrust_max: f64,
+           actuator: &Bound<'_, PyAny>, rate_gain: [f64; 3], mass: f64, gravity: f64, inertia: [f64; 3],
+           w_max: Option<f64>, rate_pole: f64, tilt_priority: u32, a_xy: f64, a_z: f64, max_body_rate: f64,
+           rate_loop_hz: f64) -> PyResult<Self> {
+        let mut bs = Vec::with_capacity(barriers.len());
+        for (kind, center, limit, r, poles, priority, altitude) in barriers {
+            let k = kind_of(&kind)?;
+            if center.len() != limit.len() || limit.is_empty() || limit.len() > 2 {
+                return Err(PyValueError::new_err(format!("{kind}: centre and limit need 1 or 2 values each")));
+            }
+            let cfg = Cfg { kind: k, center: two(&center), limit: two(&limit), n: limit.len(), r };
+            bs.push(PlanBarrier { cfg, poles, priority, altitude });
+        }
+        let tag: String = actuator.get_item(0)?.extract()?;
+        let act = match tag.as_str() {
+            "ideal" => Actuator::Ideal { torque_max: actuator.get_item(1)?.extract()? },
+            "rotors" => Actuator::Rotors {
+                inv: actuator.get_item(1)?.extract()?,
+                fmax: actuator.get_item(2)?.extract()?,
+                yaw_sorted: actuator.get_item(3)?.extract()?,
+            },
+            _ => return Err(PyValueError::new_err(format!("actuator model {tag:?}: expected ideal or rotors"))),
+        };
+        let plan = Plan {
+            barriers: bs, thrust_max, actuator: act, rate_gain, model: Model { mass, gravity, inertia },
+            w_max, rate_pole, tilt_priority, a_xy, a_z, max_body_rate, rate_loop_hz,
+        };
+        Ok(NativePlan { plan })
+    }
+
+    /// One step of the filter: returns (safe (F, p, q, r), nominal (F̂, τ̂x, τ̂y), inputs (F*, Mx, My),
+    /// thrust_status, torque_status, intervened, [(h, margin, active, relaxed, chain)], [(barrier index, overshoot)]).
+    #[pyo3(signature = (t, pos, vel, rot, omega, dist, nominal, limits, dist_margin, omega_margin, walk, hold))]
+    #[allow(clippy::too_many_arguments, clippy::type_complexity)]
+    fn certify(&self, t: f64, pos: [f64; 3], vel: [f64; 3], rot: [[f64; 3]; 3], omega: [f64; 3], dist: [f64; 3],
+               nominal: [f64; 4], limits: Vec<Option<Vec<f64>>>, dist_margin: Option<[f64; 3]>,
+               omega_margin: Option<[f64; 3]>, walk: Option<f64>, hold: f64)
+               -> PyResult<(
+                   (f64, f64, f64, f64), (f64, f64, f64), (f64, f64, f64), &'static str, &'static str, bool,
+                   Vec<(f64, f64, bool, bool, Vec<f64>)>, Vec<(usize, f64)>)> {
+        if limits.len() != self.plan.barriers.len() {
+            return Err(PyValueError::new_err("limits: one entry (or None) per barrier of the plan"));
+        }
+        let st = State { t, pos, vel, r: rot, omega, dist };
+        let margins = Margins {
+            limits: limits.iter().map(|m| m.as_ref().map(|v| two(v))).collect(),
+            dist: dist_margin, omega: omega_margin, walk,
+        };
+        let o = filter::certify(&self.plan, &st, nominal, &margins, hold)
+            .map_err(|e| match e {
+                filter::StepError::Barrier(barriers::BarrierError::Overflow) =>
+                    PyOverflowError::new_err("native certify: a barrier's power overflowed"),
+                filter::StepError::Barrier(b) => PyValueError::new_err(format!("native certify: {b}")),
+                filter::StepError::Qp(q) => PyValueError::new_err(format!("native certify: QP: {q:?}")),
+            })?;
+        let reports = o.reports.iter()
+            .map(|r| (r.h, r.margin, r.active, r.relaxed, r.chain[..r.delta].to_vec()))
+            .collect();
+        Ok(((o.safe[0], o.safe[1], o.safe[2], o.safe[3]), (o.nominal[0], o.nominal[1], o.nominal[2]),
+            (o.inputs[0], o.inputs[1], o.inputs[2]), status_str(&o.thrust_status), status_str(&o.torque_status),
+            o.intervened, reports, o.overshoot))
+    }
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<NativePlan>()?;
+    m.add("__doc__", "quadsafe's compiled hot path; companion/law/native.py is its Python face")?;
+    kalman_glue::register(m)?;
+    Ok(())
+}
+
+mod kalman_glue {
+    use pyo3::prelude::*;
+    pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+        Ok(())
+    }
+}
