@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from . import actuators, dynamics
+from . import actuators, dynamics, native_physics
 from .autopilot import Autopilot
 from .sensors import Sensors
 from .wind import Wind
@@ -46,6 +46,26 @@ class Vehicle:
         self.ticks = 0
         self.applied = (0.0, (0.0, 0.0, 0.0))    # F, τ over the last physics step
         self._fext = (0.0, 0.0, 0.0)               # the wind held over the current tick
+        self._native = native_physics.native_plant(self)   # the compiled steps (None: not built, or not this plant)
+        self._checked = None                       # the last state the compiled step found finite
+        self.native_steps = 0
+
+    def _native_steps(self, n: int, fext) -> bool:
+        """n physics steps through the compiled path if it applies now (False: nothing done)."""
+        if self._native is None:
+            return False
+        out = native_physics.run(self._native, self, n, fext)
+        if out is None:
+            return False
+        s, F, tau, done, finite = out
+        if done:
+            self.state, self.applied = s, (F, tau)
+            self.steps += done
+            self.native_steps += done
+            self._checked = s if finite else None
+        for _ in range(n - done):          # the Python step raises where the compiled one stopped
+            self._python_step(fext)
+        return True
 
     @property
     def t(self) -> float:
@@ -62,6 +82,10 @@ class Vehicle:
 
     def step(self, fext=(0.0, 0.0, 0.0)) -> None:
         """One physics step under the external force fext (N, world)."""
+        if not self._native_steps(1, fext):
+            self._python_step(fext)
+
+    def _python_step(self, fext) -> None:
         F, tau = self.autopilot.demand(self.state)
         F, tau = self.actuator.apply(F, tau)
         s = dynamics.rk4_step(self.state, self.h, F, tau, fext, self._k)
@@ -73,10 +97,12 @@ class Vehicle:
 
     def advance_tick(self) -> str | None:
         """Step physics to the next telemetry tick; a STATUSTEXT-worthy message if the autopilot has one."""
-        step = self.step
         fext = self.wind.current()          # held over the tick (the gust updates per tick)
-        for _ in range(self.steps_per_tick - self.steps % self.steps_per_tick):
-            step(fext)
+        n = self.steps_per_tick - self.steps % self.steps_per_tick
+        if not self._native_steps(n, fext):
+            step = self._python_step
+            for _ in range(n):
+                step(fext)
         return self._end_tick()
 
     def advance_step(self) -> tuple[bool, str | None]:
@@ -93,7 +119,7 @@ class Vehicle:
         self.ticks += 1
         self.wind.update(self.steps_per_tick * self.h)
         s = self.state
-        if not all(math.isfinite(v) for v in s):
+        if s is not self._checked and not all(math.isfinite(v) for v in s):
             raise FloatingPointError(f"state is not finite at t={self.t}: {s}")
         return self.autopilot.update(self.t, s)
 
