@@ -190,3 +190,60 @@ def test_a_parameter_the_compiled_types_cannot_hold_is_answered_alike():
     st = VehicleState(0.0, (0.0, 0.0, -3.0), (0.5, 0.2, 0.0), ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
                       (0.1, 0.0, 0.0), (0.0, 0.0, 0.0), (0.1,) * 3)
     _same((st, RateCommand(5.0, 0.3, -0.2, 0.1), barriers, profile, Model.from_profile(profile)), {})
+
+
+def _estimator_calls(scn, duration):
+    """Every call a flight makes on its estimator (python core): (method, args), in order."""
+    from companion.law.estimator import StateEstimator
+    calls = []
+    names = ("command_sent", "update_position", "update_attitude", "state", "std", "omega_std", "input_unknown",
+             "state_at", "disturbance")
+    real = {n: getattr(StateEstimator, n) for n in names if callable(getattr(StateEstimator, n, None))}
+
+    def spy(name):
+        def f(self, *args, **kw):
+            calls.append((name, args, kw))
+            return real[name](self, *args, **kw)
+        return f
+    for n in real:
+        setattr(StateEstimator, n, spy(n))
+    try:
+        sim.run(scn, duration=duration, core="python")
+    finally:
+        for n, f in real.items():
+            setattr(StateEstimator, n, f)
+    return calls
+
+
+@pytest.mark.parametrize("name", ["unified", "px4-wind-lv"])
+def test_the_estimator_kernels_agree_over_a_flight_with_gaps_and_late_samples(name):
+    """The compiled prediction and update kernels: the same calls into a python-core and a native-core estimator
+    leave the same x and P (1e-9), also through a dropped stretch, a late and an out-of-order sample and an
+    unknown input."""
+    import numpy as np
+    from companion.law.estimator import StateEstimator
+    scn = load_scenario(name) if name == "unified" else _drawn(name)
+    calls = _estimator_calls(scn, 3.0)
+    profile = load_profile(scn.profile)
+    ests = [StateEstimator(profile, scn.noise, act_sigma=5e-4, core=c) for c in ("python", "native")]
+    assert ests[0]._predict_step.__func__ is not ests[1]._predict_step.__func__
+    rng = random.Random(5)
+    held = None
+    for i, (meth, args, kw) in enumerate(calls):
+        if 300 <= i < 380 and meth.startswith("update"):
+            continue                                     # 80 samples lost
+        if meth == "update_position" and rng.random() < 0.02:
+            held = (meth, args, kw)                      # arrives after the next one: out of order
+            continue
+        if i == 500:
+            for e in ests:
+                e.input_unknown()
+        outs = [getattr(e, meth)(*args, **kw) for e in ests]
+        if held is not None and meth == "update_attitude":
+            outs += [getattr(e, held[0])(*held[1], **held[2]) for e in ests]
+            held = None
+        for e_py, e_nat in [ests]:
+            assert np.allclose(e_py.kf.x, e_nat.kf.x, rtol=TOL, atol=TOL), (i, meth)
+            assert np.allclose(e_py.kf.P, e_nat.kf.P, rtol=TOL, atol=TOL), (i, meth)
+    c_py, c_nat = (vars(e.counters) for e in ests)
+    assert c_py == c_nat and sum(c_py.values()) > 0

@@ -82,6 +82,7 @@ an explicit inverse, copies of x, P and z) and a Q recomputed whenever dt change
 from __future__ import annotations
 
 import math
+import types
 from dataclasses import dataclass
 
 import numpy as np
@@ -253,7 +254,7 @@ class EstimatorCounters:
 class StateEstimator:
     """An EKF over [r, η, ṙ, Ω] (+ disturbances) fed with telemetry and the commands actually sent."""
 
-    def __init__(self, profile: Profile, noise_scale: float = 1.0, act_sigma: float = 0.0):
+    def __init__(self, profile: Profile, noise_scale: float = 1.0, act_sigma: float = 0.0, core: str | None = None):
         self.profile = profile
         # 1-σ of when a command really starts to act (s; 0 in lockstep, where it acts at the tick).  In real
         # time the autopilot picks a setpoint up at its next rate-loop cycle after it arrives, so the time is
@@ -317,6 +318,12 @@ class StateEstimator:
         self._switches: list[tuple[int, float, tuple]] = []
         self._switch_seq = 0
         self._reset_prior()
+        # The compiled kernels (companion._native, the "native" core; None: the process's core) for the prediction
+        # sub-step and the update, in place on kf.x and kf.P; everything else here is the same either way.
+        from . import native
+        if native.kalman_native(core):
+            self._predict_step = types.MethodType(native.predict_step, self)
+            self._update = types.MethodType(native.update, self)
 
     # -- inputs ---------------------------------------------------------------------------
     def command_sent(self, F: float, rates: tuple[float, float, float], t_act: float | None = None) -> None:

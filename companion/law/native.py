@@ -55,6 +55,36 @@ def select(core: str | None = None):
     return certify
 
 
+def kalman_native(core: str | None = None) -> bool:
+    """Whether an estimator on this core runs the compiled prediction and update kernels."""
+    return select(core) is certify
+
+
+def _fresh_P(est) -> None:
+    """kf.P as a fresh C-contiguous, aligned, writeable float64 array (what the kernels work on in place)."""
+    import numpy as np
+    est.kf.P = np.array(est.kf.P, dtype=float, order="C")
+
+
+def predict_step(est, h: float) -> None:
+    """StateEstimator._predict_step compiled (the per-h constants stay cached in Python)."""
+    args = (h, est.F_cmd, est.rates_cmd, est.input_known, est._step_constants(h), (est.m, est.g, est.kw))
+    try:
+        _native.predict_step(est._xv, est.kf.P, *args)
+    except TypeError:          # P rebound to a non-contiguous, read-only or other-dtype array
+        _fresh_P(est)
+        _native.predict_step(est._xv, est.kf.P, *args)
+
+
+def update(est, z, rows, block, r, R):
+    """StateEstimator._update compiled (``block`` is rows × rows, as the estimator's selection builds it)."""
+    try:
+        return _native.update(est._xv, est.kf.P, z, rows, r, R)
+    except TypeError:
+        _fresh_P(est)
+        return _native.update(est._xv, est.kf.P, z, rows, r, R)
+
+
 def name_of(fn) -> str:
     """'native' or 'python': which core a certify function is (for banners and the bench)."""
     return "native" if fn is certify else "python"

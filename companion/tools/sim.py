@@ -110,7 +110,7 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
     model = Model.from_profile(profile)
     barriers = barriers if barriers is not None else BarrierSet(profile, scn.barriers)
     check_events(scn, profile)
-    kf = StateEstimator(profile, noise_scale=noise) if estimator == "kalman" else None
+    kf = StateEstimator(profile, noise_scale=noise, core=core) if estimator == "kalman" else None
     events = list(scn.events)
     res = SimResult(scn.name, filtered, noise, estimator, duration)
     cols = {k: [] for k in HEADER.split(",")}

@@ -10,6 +10,7 @@
 mod barriers;
 mod filter;
 mod kalman;
+mod kalman_py;
 mod qp;
 
 use pyo3::exceptions::{PyOverflowError, PyValueError};
@@ -124,13 +125,6 @@ impl NativePlan {
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativePlan>()?;
     m.add("__doc__", "quadsafe's compiled hot path; companion/law/native.py is its Python face")?;
-    kalman_glue::register(m)?;
+    kalman_py::register(m)?;
     Ok(())
-}
-
-mod kalman_glue {
-    use pyo3::prelude::*;
-    pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
-        Ok(())
-    }
 }
