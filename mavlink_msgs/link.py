@@ -97,6 +97,7 @@ class Link:
         self.parser = mavlink.MAVLink(None)
         self.parser.robust_parsing = True
         self.stats = LinkStats()
+        self.last_send_error = ""
         self.peers: list[tuple] = []          # where udpin replies go
         self.locked: tuple | None = None      # the one address accepted (udpout: its peer; udpin: lock())
         self.signatures = SignatureCheck(signing_key) if signing_key is not None else None
@@ -257,20 +258,22 @@ class Link:
         self.send_bytes(data)
         return data
 
-    def send_bytes(self, data: bytes) -> None:
-        """Send raw, already framed bytes (routing keeps them unchanged)."""
+    def send_bytes(self, data: bytes) -> bool:
+        """Send raw, already framed bytes (routing keeps them unchanged); False if the socket refused them (counted,
+        and the reason kept in ``last_send_error`` for the caller to say)."""
         if self.sock is None:
-            return
+            return False
         try:
             if self.kind.startswith("tcp"):
                 self.sock.send(data)
             else:
                 for peer in self.peers:
                     self.sock.sendto(data, peer)
-        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+        except OSError as e:          # full buffer (BlockingIOError), refused, unreachable, interrupted, ...
             self.stats.send_errors += 1
-        except OSError:
-            self.stats.send_errors += 1
+            self.last_send_error = f"{type(e).__name__}: {e}"
+            return False
+        return True
 
     def close(self) -> None:
         for s in (self.sock, self._listen):

@@ -315,3 +315,30 @@ def test_when_nothing_of_ours_acts_for_the_vehicles_timeout_the_estimator_takes_
     assert not core.estimator.input_known
     commanded(core, now, ms, 3, 0.004, q=0.5)               # the rate is back: commands act again
     assert core.estimator.input_known
+
+
+def test_a_safe_command_the_socket_refuses_is_said_not_only_counted():
+    """issue 14: the vehicle keeps flying its previous command when a safe one is not sent, so the operator is told
+    (at most once a second, with the count) and the periodic report carries it."""
+    from companion.runtime.core import VEHICLE, Out
+    from companion.runtime.process import CompanionProcess
+    from mavlink_msgs.messages import AttitudeTarget
+    profile = load_profile("paper")
+    core = CompanionCore(profile, BarrierSet(profile, ()), CoreConfig())
+    said = []
+    proc = CompanionProcess(core, "udpout:127.0.0.1:14999", "udpin:127.0.0.1:0", [],
+                            log=lambda text, **kw: said.append(text))
+    try:
+        safe = AttitudeTarget.rates_thrust(0.1, 0.0, 0.0, 0.5, time_boot_ms=10).to_msg()
+        proc.dispatch([Out(VEHICLE, msg=safe)])
+        assert proc.safe_send_failures == 0 and not said          # sent: nothing to say
+        proc.vehicle.sock.close()                                   # the socket now refuses every send (EBADF)
+        for _ in range(3):
+            proc.dispatch([Out(VEHICLE, msg=safe)])
+        assert proc.safe_send_failures == 3
+        assert len(said) == 1 and "could not send a safe command" in said[0] and "1 failed" in said[0]
+        proc.report()
+        assert "safe commands not sent 3" in said[-1]
+    finally:
+        for link in [proc.vehicle, *proc.ground]:
+            link.close()

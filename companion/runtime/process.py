@@ -109,6 +109,8 @@ class CompanionProcess:
         self._next_bad_say = 0.0
         self.encode_errors = 0
         self.handler_errors = 0
+        self.safe_send_failures = 0         # safe commands the vehicle link's socket refused (said, not only counted)
+        self._next_send_say = 0.0
         self._commanding_said = False
         self.running = True
 
@@ -124,10 +126,22 @@ class CompanionProcess:
             if self.tlog and o.msg is not None:
                 self.tlog.write(data)
             if o.to == VEHICLE:
-                self.vehicle.send_bytes(data)
+                if not self.vehicle.send_bytes(data) and o.msg is not None \
+                        and o.msg.get_type() == "SET_ATTITUDE_TARGET":
+                    self._safe_send_failed()
             else:
                 for g in self.ground:
                     g.send_bytes(data)
+
+    def _safe_send_failed(self) -> None:
+        """A safe command the socket would not take: the vehicle keeps flying its previous one, so say it (at most
+        once a second, with the count since the last time said)."""
+        self.safe_send_failures += 1
+        now = time.monotonic()
+        if now >= self._next_send_say:
+            self._next_send_say = now + 1.0
+            self.log(f"[companion] could not send a safe command to the vehicle ({self.vehicle.last_send_error}); "
+                     f"{self.safe_send_failures} failed so far", file=sys.stderr)
 
     def step(self, timeout: float = 0.01) -> None:
         links = [self.vehicle, *self.ground]
@@ -203,6 +217,7 @@ class CompanionProcess:
                  f"{c.refusals()} foreign system {c.foreign_system}; dropped: {_bad_text(b)}"
                  + (f"; handler errors {self.handler_errors}" if self.handler_errors else "")
                  + (f"; encode errors {self.encode_errors}" if self.encode_errors else "")
+                 + (f"; safe commands not sent {self.safe_send_failures}" if self.safe_send_failures else "")
                  + ("; refusals: " + ", ".join(f"{k} {n}" for k, n in sorted(c.refused.items())) if c.refused else ""),
                  file=sys.stderr)
 
