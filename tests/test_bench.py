@@ -28,7 +28,7 @@ def test_bench_runs_briefly_and_writes_well_formed_json(tmp_path):
     relays = {(r["relay"], r["rate_hz"]) for r in data["latency"]}
     assert relays == {(k, r) for k in ("raw", "pymavlink", "companion") for r in (250.0, 1000.0)}
     for r in data["latency"] + data["sweep"]["runs"]:
-        assert r["sent"] > 0 and r["answered"] + r["lost"] == r["sent"]
+        assert r["sent"] > 0 and r["answered"] + r["superseded"] + r["lost"] == r["sent"]
         assert r["answered"] == 0 or math.isfinite(r["p50_us"])
     assert all(v > 0 for v in data["physics_rtf"].values())
     for name in ("thrust_qp", "torque_qp"):

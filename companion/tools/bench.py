@@ -389,6 +389,7 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
         ti, k = 0, 0
         sent_t: dict[int, float] = {}      # seq -> send time (measured commands only)
         pending: dict[int, int] = {}       # residue -> seq
+        superseded = 0
         lat: list[float] = []
         outputs = 0
         cur_ms = 0
@@ -441,6 +442,11 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
                         seq = pending.pop(res, None)
                         if seq is not None:
                             lat.append(ta - sent_t[seq])
+                            # Older nominals still waiting were superseded: the companion answers at most one
+                            # per telemetry tick with the newest it has (issue 11's measured rule).
+                            for key in [r_ for r_, k_ in pending.items() if k_ < seq]:
+                                del pending[key]
+                                superseded += 1
             if gsock in r:
                 while True:
                     try:
@@ -458,7 +464,8 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
         gsock.close()
     n = len(sent_t)
     out = {"relay": kind, "rate_hz": rate_hz, "seconds": seconds, "sent": n, "answered": len(lat),
-           "lost": n - len(lat), "late": sum(1 for x in lat if x > LATE_S), "outputs": outputs}
+           "superseded": superseded, "lost": n - len(lat) - superseded,
+           "late": sum(1 for x in lat if x > LATE_S), "outputs": outputs}
     if lat:
         s = sorted(lat)
         out.update(p50_us=statistics.median(s) * 1e6, p99_us=s[min(len(s) - 1, int(0.99 * len(s)))] * 1e6,
@@ -690,7 +697,8 @@ def run(args) -> dict:
     if "latency" in parts:
         out["latency"] = []
         print(f"\n2. latency added over loopback, command -> vehicle (µs), {args.seconds:g} s per run")
-        print(f"   {'relay':10s} {'rate':>6s} {'sent':>6s} {'lost':>5s} {'late':>5s} {'p50':>8s} {'p99':>8s} {'max':>8s}")
+        print(f"   {'relay':10s} {'rate':>6s} {'sent':>6s} {'super':>6s} {'lost':>5s} {'late':>5s} {'p50':>8s} "
+              f"{'p99':>8s} {'max':>8s}   (super: superseded by a newer nominal answered within the tick)")
         for rate in (250.0, 1000.0):
             row = {}
             for kind in ("raw", "pymavlink", "companion"):
@@ -698,7 +706,7 @@ def run(args) -> dict:
                 r = latency_run(kind, rate, args.seconds, fl)
                 out["latency"].append(r)
                 row[kind] = r
-                print(f"   {kind:10s} {rate:6.0f} {r['sent']:6d} {r['lost']:5d} {r['late']:5d} "
+                print(f"   {kind:10s} {rate:6.0f} {r['sent']:6d} {r['superseded']:6d} {r['lost']:5d} {r['late']:5d} "
                       f"{r.get('p50_us', math.nan):8.0f} {r.get('p99_us', math.nan):8.0f} {r.get('max_us', math.nan):8.0f}")
             c, b = row["companion"], row["pymavlink"]
             if "p50_us" in c and "p50_us" in b:
@@ -709,13 +717,14 @@ def run(args) -> dict:
     if "sweep" in parts:
         rates = [float(x) for x in args.rates.split(",")]
         sweep, best = [], None
-        print(f"\n3. highest command rate with zero loss (lost = never answered, late = answered > {LATE_S * 1e3:g} ms)")
+        print(f"\n3. highest command rate with zero loss (lost = never answered nor superseded by a newer nominal "
+              f"answered, late = answered > {LATE_S * 1e3:g} ms)")
         for rate in rates:
             _log(f"  sweep: companion at {rate:g} Hz ...")
             r = latency_run("companion", rate, args.seconds, fl)
             sweep.append(r)
             ok = r["lost"] == 0 and r["late"] == 0 and r["sent"] > 0
-            print(f"   {rate:7.0f} Hz: sent {r['sent']}, lost {r['lost']}, late {r['late']}, "
+            print(f"   {rate:7.0f} Hz: sent {r['sent']}, superseded {r['superseded']}, lost {r['lost']}, late {r['late']}, "
                   f"p50 {r.get('p50_us', math.nan):.0f} µs, p99 {r.get('p99_us', math.nan):.0f} µs"
                   + ("" if ok else "  <- not sustained"))
             if not ok:
