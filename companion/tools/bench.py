@@ -4,9 +4,9 @@ A composition module (like ``sim`` and ``demo``): it may import ``plant``.  Five
 
 1. **Per-stage cost of one control step**, median and p99 over ``--steps`` ticks of a recorded noisy
    unified flight (the real telemetry datagrams and nominals of an in-process flight through
-   :class:`~companion.runtime.core.CompanionCore`, replayed stage by stage): decode, Kalman update, barrier
-   derivatives, thrust QP, torque QP, encode; the real ``certify`` call; and the whole core
-   (telemetry messages → safe command; nominal → safe command).
+   :class:`~companion.runtime.core.CompanionCore`, replayed stage by stage): decode, Kalman update, the
+   ``certify`` each core ships (python, the reference, and native, compiled; side by side on the same ticks),
+   encode; and the whole core (telemetry messages → safe command; nominal → safe command).
 2. **Latency added over loopback**, in one run, against raw UDP forwarding and a bare pymavlink relay
    (decode, re-encode, send): a load generator streams SET_ATTITUDE_TARGET at 250 Hz and 1 kHz through
    the relay to a fake vehicle, which replays the recorded flight's telemetry back (ATTITUDE,
@@ -43,7 +43,7 @@ from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario
 
 from ..law import qp
-from ..law.config import ALTITUDE_KINDS, LATERAL_KINDS, BarrierSet
+from ..law.config import BarrierSet
 from ..runtime.core import VEHICLE, CompanionCore, CoreConfig
 from ..law.estimator import StateEstimator
 from ..law.nominal import RateCommand, nominal_command
@@ -86,8 +86,6 @@ class Tick:
     nominal_cmd: RateCommand
     state: object               # the estimate the filter saw
     margins: dict
-    alt: list                   # active barriers at this tick
-    lat: list
     sent: tuple                 # (F newtons, (p, q, r)) the estimator was told was sent
 
 
@@ -152,7 +150,6 @@ def record_flight(steps: int, progress=None) -> Flight:
         thrust = profile.thrust_curve.to_normalized(nom.F, F_max)
         sp = AttitudeTarget.rates_thrust(nom.p, nom.q, nom.r, thrust, time_boot_ms=ms).to_msg().pack(penc)
         margins = dict(core.filter.margins)
-        alt, lat = core.barriers.active(ALTITUDE_KINDS), core.barriers.active(LATERAL_KINDS)
         nominal_cmd = RateCommand(profile.thrust_curve.to_newtons(thrust, F_max), nom.p, nom.q, nom.r)
         del sent[:]
         outs = []
@@ -162,7 +159,7 @@ def record_flight(steps: int, progress=None) -> Flight:
         safe = [o.msg for o in outs if o.to == VEHICLE and o.msg is not None]
         if safe:
             v.autopilot.accept_setpoint(AttitudeTarget.from_msg(safe[-1]), t)
-        fl.ticks.append(Tick(tlm, sp, nominal_cmd, est, margins, alt, lat, sent[-1] if sent else None))
+        fl.ticks.append(Tick(tlm, sp, nominal_cmd, est, margins, sent[-1] if sent else None))
         v.advance_tick()
         if progress and k % 500 == 0:
             progress(k / steps)
