@@ -7,7 +7,10 @@ connects as a client (ArduPilot SITL's serial 0 on 5760); ``tcpin:HOST:PORT`` ac
 :meth:`Link.recv` drains *every* pending datagram at once and hands back decoded messages with
 their raw bytes, so a router can forward bytes unchanged.  Each UDP datagram is parsed on its
 own: a truncated frame is dropped and counted instead of poisoning the next datagram.
-pymavlink does all framing and CRC checks.
+pymavlink does the framing and CRC checks — except on the hot path: a datagram whose every frame is one of the
+four hot messages (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, SET_ATTITUDE_TARGET) with a good CRC is cut
+and decoded by the compiled codec (mavlink_msgs._native, issue 14) into the same pymavlink message objects
+(tests/test_native_mavlink.py holds them equal); anything else in a datagram sends all of it through pymavlink.
 """
 from __future__ import annotations
 
@@ -18,6 +21,16 @@ from dataclasses import dataclass, field
 
 from .dialect import mavlink, new_encoder
 from .signing import BAD_SIGNATURE, REPLAY, SIGNED, UNSIGNED, SignatureCheck, enable_outgoing
+
+try:
+    import os as _os
+    from . import _native as _codec
+    if _os.environ.get("QS_CORE") == "python":
+        _codec = None                   # the reference everywhere: pymavlink parses
+except ImportError:                     # not built: pymavlink parses everything
+    _codec = None
+_HOT_CLASSES = {mid: mavlink.mavlink_map[mid] for mid in (30, 31, 32, 82)}
+_ARRAY_FIELDS = {31: (8,), 82: (4,)}    # repr_offset_q, q: pymavlink hands arrays back as lists
 
 MAX_UDP_PEERS = 16   # udpin answers at most this many distinct senders (newest kept)
 
@@ -64,6 +77,34 @@ def parse_connection(conn: str) -> tuple[str, str, int]:
     if not 0 <= port <= 65535:
         raise ValueError(f"connection {conn!r}: port {port} out of range")
     return ("udpin" if kind == "udp" else kind), host, port
+
+
+def _hot_messages(data: bytes) -> list | None:
+    """The datagram's messages decoded by the compiled codec when every frame in it is a hot one with a good CRC
+    (the telemetry and setpoint traffic), as pymavlink's parser would build them; None otherwise (pymavlink then
+    parses the whole datagram, with all its error accounting)."""
+    items = _codec.parse(data)
+    if not items:
+        return None
+    msgs = []
+    for off, length, kind, msgid, sysid, compid, seq, _signed, crc_ok, fields in items:
+        if fields is None:
+            return None
+        raw = bytearray(data[off:off + length])
+        fields = list(fields)
+        for i in _ARRAY_FIELDS.get(msgid, ()):
+            fields[i] = list(fields[i])
+        m = _HOT_CLASSES[msgid](*fields)
+        v2 = raw[0] == 0xFD
+        siglen = 13 if v2 and raw[2] & 0x01 else 0
+        m._signed = False                  # (pymavlink's own check: no key in our parsers; ours is signing.py)
+        m._msgbuf = raw
+        m._payload = raw[6:-(2 + siglen)]
+        m._crc = raw[-(2 + siglen)] | raw[-(1 + siglen)] << 8
+        m._header = mavlink.MAVLink_header(msgid, raw[2] if v2 else 0, raw[3] if v2 else 0, raw[1], seq, sysid,
+                                           compid)
+        msgs.append(m)
+    return msgs
 
 
 def _reset_parser(p: mavlink.MAVLink) -> bool:
@@ -173,6 +214,10 @@ class Link:
         return out
 
     def _parse(self, data: bytes, addr, out: list[Received], stream: bool) -> None:
+        msgs = _hot_messages(data) if _codec is not None and not stream else None
+        if msgs is not None:
+            self._accept_messages(msgs, addr, out)
+            return
         try:
             msgs = self.parser.parse_buffer(data) or []
         except Exception as e:   # pymavlink raises on some malformed payloads
@@ -180,6 +225,12 @@ class Link:
             self.stats.bad_data += 1
             self.stats.reject(f"undecodable frame from {addr}: {e}")
             _reset_parser(self.parser)
+        self._accept_messages(msgs, addr, out)
+        if not stream and _reset_parser(self.parser):
+            self.stats.truncated += 1
+            self.stats.reject(f"truncated frame from {addr}")
+
+    def _accept_messages(self, msgs, addr, out: list[Received]) -> None:
         for m in msgs:
             if m.get_type().startswith("UNKNOWN_"):
                 # pymavlink hands unknown ids back as UNKNOWN_<id> *without* a CRC check: not forwarded (they
@@ -211,9 +262,6 @@ class Link:
                 signed = verdict == SIGNED
             self.stats.messages += 1
             out.append(Received(m, raw, addr, signed))
-        if not stream and _reset_parser(self.parser):
-            self.stats.truncated += 1
-            self.stats.reject(f"truncated frame from {addr}")
 
     def lock(self, addr: tuple) -> None:
         """From now on accept datagrams only from ``addr`` and send only to it (a udpin link that has learnt

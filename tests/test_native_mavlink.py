@@ -2,8 +2,8 @@
 
 Exact: encoded bytes bit for bit (pymavlink's payload truncation, sequence, signing), decoded floats by their bits,
 the cut of corrupted datagrams into frames and their verdicts as the project's robust pymavlink parser reaches
-them, and signature verdicts against SignatureCheck.  (Built and tested here; the link and the node do not use it
-yet.)  Skips without a Rust toolchain.
+them, signature verdicts against SignatureCheck, and a link's messages and counters with and without it.  Skips
+without a Rust toolchain.
 """
 from __future__ import annotations
 
@@ -151,3 +151,48 @@ def test_signature_verdicts_are_those_of_the_projects_check():
         assert mine.check(raw, wall) == ref.check(raw, wall), i
     assert mine.counts == ref.counts and sum(ref.counts.values()) == 600
     assert min(ref.counts.values()) > 0            # every verdict was exercised
+
+
+def _view(m):
+    h = m._header
+    return (m.get_type(), _bits(tuple(getattr(m, n) for n in m.get_fieldnames())), bytes(m.get_msgbuf()),
+            bytes(m._payload), m._crc, m._signed, (h.msgId, h.incompat_flags, h.compat_flags, h.mlen, h.seq,
+                                                   h.srcSystem, h.srcComponent))
+
+
+def test_a_link_hands_back_the_same_messages_and_counts_with_or_without_the_codec(monkeypatch):
+    """Link._parse with the codec (datagrams of hot frames only) against pymavlink's path for all of it: equal
+    messages — fields, header, bytes, CRC — and equal counters, on clean, mixed, corrupted and signed datagrams."""
+    from mavlink_msgs import link as link_mod
+    rng = random.Random(21)
+    key = bytes(range(32))
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    senc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    senc.signing.secret_key, senc.signing.link_id, senc.signing.timestamp = key, 0, signing.now_ticks()
+    senc.signing.sign_outgoing = True
+    datagrams = []
+    for i in range(1500):
+        e = senc if i % 3 == 0 else enc
+        frames = [bytes(_random_message(rng).pack(e)) for _ in range(rng.randint(1, 3))]
+        if rng.random() < 0.1:
+            frames.append(bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(e)))   # not a hot one
+        data = bytearray(b"".join(frames))
+        if rng.random() < 0.2:
+            data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+        datagrams.append(bytes(data))
+    fast = 0
+    results = []
+    for use_codec in (False, True):
+        monkeypatch.setattr(link_mod, "_codec", nat if use_codec else None)
+        lk = link_mod.Link("udpin:127.0.0.1:0", signing_key=key)
+        try:
+            out = []
+            for d in datagrams:
+                lk._parse(d, ("127.0.0.1", 1), out, stream=False)
+                fast += use_codec and link_mod._hot_messages(d) is not None
+            results.append(([(_view(r.msg), r.raw, r.signed) for r in out], vars(lk.stats)))
+        finally:
+            lk.close()
+    assert results[0][0] == results[1][0]
+    assert results[0][1] == results[1][1]
+    assert fast > 900                      # most datagrams took the compiled path
