@@ -37,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mavlink_msgs import link as link_mod
 from mavlink_msgs.dialect import mavlink, new_encoder
 from mavlink_msgs.messages import AttitudeTarget
 from mavlink_msgs.profile import load_profile
@@ -184,6 +185,15 @@ def _qp_instances(tk: Tick, barriers, profile, model) -> tuple:
     return seen[0], seen[1]
 
 
+def _decode(parser, raw: bytes) -> list:
+    """A datagram's messages the way mavlink_msgs/link.py gets them (its hot path, else pymavlink)."""
+    if link_mod._codec is not None:
+        msgs = link_mod._hot_messages(raw)
+        if msgs is not None:
+            return msgs
+    return parser.parse_buffer(raw) or []
+
+
 def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple[dict, list]:
     """Per-stage cost over every recorded tick; also returns QP instances for part 5.
 
@@ -205,9 +215,9 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
     for i, tk in enumerate(fl.ticks):
         t0 = pc()
         msgs = []
-        for raw in tk.tlm:
-            msgs += parser.parse_buffer(raw) or []
-        nom = parser.parse_buffer(tk.nominal)
+        for raw in tk.tlm:        # as the links decode: the compiled codec for hot datagrams (when built)
+            msgs += _decode(parser, raw)
+        nom = _decode(parser, tk.nominal)
         t1 = pc()
         ns["decode"].append(t1 - t0)
         att, lpos = msgs[0], msgs[2]
@@ -269,7 +279,7 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
     return {k: _stats(v) for k, v in ns.items() if v}, qps
 
 
-STAGE_ROWS = (("decode", "decode (pymavlink: one tick's 3 telemetry datagrams + the nominal)"),
+STAGE_ROWS = (("decode", "decode (as the links do: one tick's 3 telemetry datagrams + the nominal)"),
               ("kalman", "Kalman update (update_position + update_attitude + state + std)"),
               ("certify_python", "certify(), python core (barrier rows + both QPs + policy + record)"),
               ("certify_native", "certify(), native core (the same, compiled)"),
