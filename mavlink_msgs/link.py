@@ -31,6 +31,8 @@ except ImportError:                     # not built: pymavlink parses everything
     _codec = None
 _HOT_CLASSES = {mid: mavlink.mavlink_map[mid] for mid in (30, 31, 32, 82)}
 _ARRAY_FIELDS = {31: (8,), 82: (4,)}    # repr_offset_q, q: pymavlink hands arrays back as lists
+_HOT_ENCODERS = {30: "encode_attitude", 31: "encode_attitude_quaternion", 32: "encode_local_position_ned",
+                 82: "encode_set_attitude_target"}
 
 MAX_UDP_PEERS = 16   # udpin answers at most this many distinct senders (newest kept)
 
@@ -118,10 +120,30 @@ def _reset_parser(p: mavlink.MAVLink) -> bool:
 
 
 def frame(encoder: mavlink.MAVLink, msg) -> bytes:
-    """``msg`` framed by ``encoder`` (its ids, sequence number and signing), the sequence advanced."""
-    data = msg.pack(encoder)
+    """``msg`` framed by ``encoder`` (its ids, sequence number and signing), the sequence advanced.  The four hot
+    messages are packed by the compiled codec, byte for byte as pymavlink's pack (signing included: the
+    encoder's signing timestamp advances the same way); anything it will not pack goes through pymavlink."""
+    data = _hot_frame(encoder, msg) if _codec is not None else None
+    if data is None:
+        data = msg.pack(encoder)
     # pack() stamps encoder.seq but only MAVLink.send() advances it; we never call send().
     encoder.seq = (encoder.seq + 1) % 256
+    return data
+
+
+def _hot_frame(encoder: mavlink.MAVLink, msg) -> bytes | None:
+    enc = _HOT_ENCODERS.get(msg.get_msgId()) if _codec is not None else None
+    if enc is None:
+        return None
+    sig = encoder.signing
+    signer = _codec.Signer(sig.secret_key, sig.link_id, sig.timestamp) if sig.sign_outgoing else None
+    fields = [tuple(v) if isinstance(v, list) else v for v in (getattr(msg, n) for n in msg.fieldnames)]
+    try:
+        data = getattr(_codec, enc)(encoder.seq, encoder.srcSystem, encoder.srcComponent, *fields, signer=signer)
+    except (TypeError, ValueError, OverflowError):
+        return None                      # pymavlink packs it, or says why it cannot
+    if signer is not None:
+        sig.timestamp += 1               # as pymavlink's sign_packet
     return data
 
 

@@ -196,3 +196,22 @@ def test_a_link_hands_back_the_same_messages_and_counts_with_or_without_the_code
     assert results[0][0] == results[1][0]
     assert results[0][1] == results[1][1]
     assert fast > 900                      # most datagrams took the compiled path
+
+
+def test_frames_the_links_send_are_pymavlinks_bytes_and_leave_the_encoder_alike(monkeypatch):
+    """link.frame packs the hot messages with the codec: the same bytes as pymavlink's pack, the sequence and the
+    signing timestamp advanced the same way (with the project's enable_outgoing), over a sequence wrap."""
+    from mavlink_msgs import link as link_mod
+    rng = random.Random(31)
+    msgs = [_random_message(rng) for _ in range(700)] + [mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)]
+    for signed in (False, True):
+        out = []
+        for use_codec in (False, True):
+            monkeypatch.setattr(link_mod, "_codec", nat if use_codec else None)
+            enc = mavlink.MAVLink(None, srcSystem=7, srcComponent=191)
+            if signed:
+                signing.enable_outgoing(enc, bytes(range(32)), 2)
+                enc.signing.timestamp = 123456789
+            data = [link_mod.frame(enc, m) for m in msgs]
+            out.append((data, enc.seq, enc.signing.timestamp))
+        assert out[0] == out[1]
