@@ -15,6 +15,7 @@ and decoded by the compiled codec (mavlink_msgs._native, issue 14) into the same
 from __future__ import annotations
 
 import errno
+import os
 import select
 import socket
 from dataclasses import dataclass, field
@@ -23,9 +24,8 @@ from .dialect import mavlink, new_encoder
 from .signing import BAD_SIGNATURE, REPLAY, SIGNED, UNSIGNED, SignatureCheck, enable_outgoing
 
 try:
-    import os as _os
     from . import _native as _codec
-    if _os.environ.get("QS_CORE") == "python":
+    if os.environ.get("QS_CORE") == "python":
         _codec = None                   # the reference everywhere: pymavlink parses
 except ImportError:                     # not built: pymavlink parses everything
     _codec = None
@@ -89,7 +89,7 @@ def _hot_messages(data: bytes) -> list | None:
     if not items:
         return None
     msgs = []
-    for off, length, kind, msgid, sysid, compid, seq, _signed, crc_ok, fields in items:
+    for off, length, _kind, msgid, sysid, compid, seq, _signed, _crc_ok, fields in items:
         if fields is None:
             return None
         raw = bytearray(data[off:off + length])
@@ -132,7 +132,7 @@ def frame(encoder: mavlink.MAVLink, msg) -> bytes:
 
 
 def _hot_frame(encoder: mavlink.MAVLink, msg) -> bytes | None:
-    enc = _HOT_ENCODERS.get(msg.get_msgId()) if _codec is not None else None
+    enc = _HOT_ENCODERS.get(msg.get_msgId())
     if enc is None:
         return None
     sig = encoder.signing

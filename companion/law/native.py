@@ -66,23 +66,25 @@ def _fresh_P(est) -> None:
     est.kf.P = np.array(est.kf.P, dtype=float, order="C")
 
 
+def _in_place(kernel, est, *args):
+    """A kernel on the estimator's own x and P; if P was rebound to an array the kernels cannot work on in place
+    (non-contiguous, read-only, another dtype), once more on a fresh copy of it."""
+    try:
+        return kernel(est._xv, est.kf.P, *args)
+    except TypeError:
+        _fresh_P(est)
+        return kernel(est._xv, est.kf.P, *args)
+
+
 def predict_step(est, h: float) -> None:
     """StateEstimator._predict_step compiled (the per-h constants stay cached in Python)."""
-    args = (h, est.F_cmd, est.rates_cmd, est.input_known, est._step_constants(h), (est.m, est.g, est.kw))
-    try:
-        _native.predict_step(est._xv, est.kf.P, *args)
-    except TypeError:          # P rebound to a non-contiguous, read-only or other-dtype array
-        _fresh_P(est)
-        _native.predict_step(est._xv, est.kf.P, *args)
+    _in_place(_native.predict_step, est, h, est.F_cmd, est.rates_cmd, est.input_known, est._step_constants(h),
+              (est.m, est.g, est.kw))
 
 
 def update(est, z, rows, block, r, R):
     """StateEstimator._update compiled (``block`` is rows × rows, as the estimator's selection builds it)."""
-    try:
-        return _native.update(est._xv, est.kf.P, z, rows, r, R)
-    except TypeError:
-        _fresh_P(est)
-        return _native.update(est._xv, est.kf.P, z, rows, r, R)
+    return _in_place(_native.update, est, z, rows, r, R)
 
 
 def name_of(fn) -> str:
@@ -124,11 +126,8 @@ def certify(state, nominal, barriers, profile, model, backend: str = "exact", ma
             hold: float = 0.0):
     """:func:`companion.law.safety_filter.certify`, compiled (``backend`` other than "exact": the reference)."""
     from .safety_filter import BarrierReport, FilterRecord
-    if backend != "exact":
-        from .safety_filter import certify as reference
-        return reference(state, nominal, barriers, profile, model, backend, margins, hold)
     t0 = time.perf_counter()
-    plan, kinds = _plan(barriers, profile, model)
+    plan, kinds = _plan(barriers, profile, model) if backend == "exact" else (None, ())
     if plan is None:
         from .safety_filter import certify as reference
         return reference(state, nominal, barriers, profile, model, backend, margins, hold)

@@ -134,15 +134,6 @@ impl Kind {
         }
     }
 
-    /// m, the QP input dimension (`INPUT_DIM`): 1 (F) for altitude kinds, 2 (τx, τy) otherwise.
-    pub fn input_dim(self) -> usize {
-        if self.is_altitude() {
-            1
-        } else {
-            2
-        }
-    }
-
     /// Altitude kinds take F = None (thrust is their input); the others need the thrust F*.
     pub fn is_altitude(self) -> bool {
         matches!(self, Kind::AltitudePosition | Kind::AltitudeVelocity | Kind::AltitudeCombined)
@@ -205,20 +196,6 @@ pub struct Constraint {
     pub gains: [f64; 4],
 }
 
-impl Constraint {
-    pub fn a(&self) -> &[f64] {
-        &self.a[..self.m]
-    }
-    pub fn derivs(&self) -> &[f64] {
-        &self.derivs[..self.delta]
-    }
-    pub fn chain(&self) -> &[f64] {
-        &self.chain[..self.delta]
-    }
-    pub fn gains(&self) -> &[f64] {
-        &self.gains[..self.delta]
-    }
-}
 
 /// Where Python's `barrier_constraint` would raise on a per-call input (see the module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -678,11 +655,6 @@ fn pole_data(poles: &[f64]) -> ([f64; 4], [[f64; 4]; 4]) {
     (gains, coeffs)
 }
 
-/// The ECBF gains K = (k0, …, k_{δ−1}) of the poles λ_1..λ_δ (`ecbf_gains`; δ = `poles.len()` ≤ 4).
-pub fn ecbf_gains(poles: &[f64]) -> [f64; 4] {
-    pole_data(poles).0
-}
-
 fn all_finite(st: &State, f: Option<f64>) -> bool {
     let mut ok = st.pos.iter().chain(st.vel.iter()).chain(st.omega.iter()).all(|v| v.is_finite());
     ok &= st.r.iter().flatten().all(|v| v.is_finite());
@@ -814,7 +786,7 @@ mod tests {
         assert!((c.derivs[1] - (-2.0 * z * vz / (p * p))).abs() < 1e-15);
         assert!((c.drift - (-2.0 * (vz * vz + z * 9.81) / (p * p))).abs() < 1e-14);
         assert!((c.a[0] - (2.0 * z / (model.mass * p * p))).abs() < 1e-15);
-        assert_eq!(c.gains(), &[6.0, 5.0]);
+        assert_eq!(&c.gains[..c.delta], &[6.0, 5.0]);
         assert!((c.chain[1] - (c.derivs[1] + 2.0 * c.h)).abs() < 1e-15);
     }
 

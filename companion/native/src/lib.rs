@@ -18,25 +18,12 @@ use pyo3::prelude::*;
 
 use barriers::{Cfg, Kind, Model, State};
 use filter::{Actuator, Margins, Plan, PlanBarrier};
-use qp::Status;
-
-const KINDS: [&str; 6] = ["altitude_position", "altitude_velocity", "altitude_combined", "lateral_position",
-                          "lateral_velocity", "tilt"];
 
 fn kind_of(name: &str) -> PyResult<Kind> {
-    Ok(match name {
-        "altitude_position" => Kind::AltitudePosition,
-        "altitude_velocity" => Kind::AltitudeVelocity,
-        "altitude_combined" => Kind::AltitudeCombined,
-        "lateral_position" => Kind::LateralPosition,
-        "lateral_velocity" => Kind::LateralVelocity,
-        "tilt" => Kind::Tilt,
-        _ => return Err(PyValueError::new_err(format!("unknown barrier kind {name:?}; expected one of {KINDS:?}"))),
+    Kind::from_name(name).ok_or_else(|| {
+        let names: Vec<&str> = Kind::ALL.iter().map(|k| k.name()).collect();
+        PyValueError::new_err(format!("unknown barrier kind {name:?}; expected one of {names:?}"))
     })
-}
-
-fn status_str(s: &Status) -> &'static str {
-    s.as_str()
 }
 
 fn two(v: &[f64]) -> [f64; 2] {
@@ -116,7 +103,7 @@ impl NativePlan {
             .map(|r| (r.h, r.margin, r.active, r.relaxed, r.chain[..r.delta].to_vec()))
             .collect();
         Ok(((o.safe[0], o.safe[1], o.safe[2], o.safe[3]), (o.nominal[0], o.nominal[1], o.nominal[2]),
-            (o.inputs[0], o.inputs[1], o.inputs[2]), status_str(&o.thrust_status), status_str(&o.torque_status),
+            (o.inputs[0], o.inputs[1], o.inputs[2]), o.thrust_status.as_str(), o.torque_status.as_str(),
             o.intervened, reports, o.overshoot))
     }
 }

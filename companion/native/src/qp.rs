@@ -25,6 +25,7 @@ pub struct Row {
     pub priority: u32,
 }
 
+#[cfg(test)]
 impl Row {
     /// A 1-D row `a·u + b >= 0`.
     pub fn new1(a: f64, b: f64, priority: u32) -> Row {
@@ -73,12 +74,10 @@ pub struct QpResult {
     pub candidates: usize,
 }
 
+#[cfg(test)]
 impl QpResult {
     pub fn u(&self) -> &[f64] {
         &self.u[..self.n]
-    }
-    pub fn feasible(&self) -> bool {
-        self.status == Status::Optimal
     }
 }
 
