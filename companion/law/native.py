@@ -20,6 +20,9 @@ from .actuation import mixer_inverse
 from .bridge import RATE_LOOP_HZ
 from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY
 from .nominal import RateCommand
+from . import safety_filter
+from .safety_filter import BarrierReport, FilterRecord
+from .safety_filter import certify as reference
 
 try:
     from companion import _native
@@ -44,7 +47,6 @@ def default_core() -> str:
 def select(core: str | None = None):
     """The ``certify`` function of a core: ``python`` (the reference), ``native`` (compiled; an error saying why
     when it is not built) or ``auto`` (native when built)."""
-    from .safety_filter import certify as reference
     core = core or default_core()
     if core not in CORES:
         raise ValueError(f"core must be one of {', '.join(CORES)}, got {core!r}")
@@ -93,7 +95,6 @@ def name_of(fn) -> str:
 
 
 def _plan(barriers, profile, model):
-    from . import safety_filter
     key = (barriers.version, barriers.auto_velocity, id(profile), model, safety_filter.RATE_POLE)
     cached = getattr(barriers, "_native_plan", None)
     if cached is not None and cached[0] == key:
@@ -125,11 +126,9 @@ def _plan(barriers, profile, model):
 def certify(state, nominal, barriers, profile, model, backend: str = "exact", margins: dict | None = None,
             hold: float = 0.0):
     """:func:`companion.law.safety_filter.certify`, compiled (``backend`` other than "exact": the reference)."""
-    from .safety_filter import BarrierReport, FilterRecord
     t0 = time.perf_counter()
     plan, kinds = _plan(barriers, profile, model) if backend == "exact" else (None, ())
     if plan is None:
-        from .safety_filter import certify as reference
         return reference(state, nominal, barriers, profile, model, backend, margins, hold)
     m = margins or {}
     out = plan.certify(state.t, state.pos, state.vel, state.R, state.omega, state.dist,

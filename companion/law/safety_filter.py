@@ -42,7 +42,9 @@ from .state import Model, VehicleState
 INTERVENE_TOL = 1e-9
 
 
-@dataclass(frozen=True, slots=True)
+# Records are made every step for every barrier; not frozen, as a frozen dataclass's constructor costs 4x
+# (1.0 against 0.24 µs, measured): five of them were a third of the compiled core's step.  Nothing mutates them.
+@dataclass(slots=True)
 class BarrierReport:
     kind: str
     h: float                  # barrier value on the state the filter saw
@@ -52,7 +54,7 @@ class BarrierReport:
     chain: tuple[float, ...]  # ECBF chain h_0..h_{δ−1}: all >= 0 inside the invariant set
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class FilterRecord:
     t: float
     nominal: tuple[float, float, float]   # F̂, τ̂x, τ̂y
