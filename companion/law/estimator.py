@@ -82,7 +82,6 @@ an explicit inverse, copies of x, P and z) and a Q recomputed whenever dt change
 from __future__ import annotations
 
 import math
-import types
 from dataclasses import dataclass
 
 import numpy as np
@@ -227,6 +226,40 @@ def _moved(hist) -> float:
     return out
 
 
+# State rows each message measures, in the message's order.
+_ROWS = {"pos": np.r_[0:3, 6:9], "att": np.r_[3:6, 9:12]}
+
+
+def _measurement_variances(profile: Profile, noise_scale: float) -> dict[str, np.ndarray]:
+    """R's diagonal per message kind: the profile's telemetry noise (scaled, 1-σ floored at R_FLOOR), squared."""
+    n = profile.noise
+    sd = [max(n.position * noise_scale, R_FLOOR)] * 3 + [max(n.velocity * noise_scale, R_FLOOR)] * 3
+    sa = [max(n.attitude * noise_scale, R_FLOOR)] * 3 + [max(n.rates * noise_scale, R_FLOOR)] * 3
+    return {"pos": np.array(sd) ** 2, "att": np.array(sa) ** 2}
+
+
+def _selections(r: dict[str, np.ndarray]) -> dict[str, tuple]:
+    """H only selects states: per update kind, the selected rows (in the measurement's order), the flat indices of
+    the sub-block H P Hᵀ of P, R's diagonal and R as a matrix."""
+    sel = {}
+    for k, rows in (("pos", _ROWS["pos"]), ("att", _ROWS["att"]), ("both", np.r_[_ROWS["pos"], _ROWS["att"]])):
+        rk = np.r_[r["pos"], r["att"]] if k == "both" else r[k]
+        sel[k] = (rows, rows[:, None] * N + rows, rk, np.diag(rk))
+    return sel
+
+
+def _as_measurement(t, values) -> tuple[float, np.ndarray] | None:
+    """A message's timestamp and its six values as floats, or None when they are not that (counted as rejected)."""
+    try:
+        z = np.array(values, dtype=float)
+        t = float(t)
+    except (TypeError, ValueError):
+        return None
+    if z.shape != (6,):
+        return None
+    return t, z
+
+
 @dataclass(frozen=True)
 class _Checkpoint:
     """The filter after the update at vehicle time t (what re-filtering starts again from)."""
@@ -252,7 +285,18 @@ class EstimatorCounters:
 
 
 class StateEstimator:
-    """An EKF over [r, η, ṙ, Ω] (+ disturbances) fed with telemetry and the commands actually sent."""
+    """An EKF over [r, η, ṙ, Ω] (+ disturbances) fed with telemetry and the commands actually sent.
+
+    This class is the reference, pure Python.  On the native core (``core``; None: the process's, QS_CORE)
+    ``StateEstimator(...)`` makes a :class:`NativeStateEstimator` instead: the same estimator compiled whole."""
+
+    def __new__(cls, profile: Profile | None = None, noise_scale: float = 1.0, act_sigma: float = 0.0,
+                core: str | None = None):
+        # (no profile: copy and pickle re-making an instance of the class they were given)
+        from . import native
+        if cls is StateEstimator and profile is not None and native.kalman_native(core):
+            cls = NativeStateEstimator
+        return super().__new__(cls)
 
     def __init__(self, profile: Profile, noise_scale: float = 1.0, act_sigma: float = 0.0, core: str | None = None):
         self.profile = profile
@@ -266,19 +310,10 @@ class StateEstimator:
         self.m = profile.frame.mass
         self.g = profile.frame.gravity
         self.kw = tuple(float(k) for k in profile.rate_gain)
-        n = profile.noise
-        sd = [max(n.position * noise_scale, R_FLOOR)] * 3 + [max(n.velocity * noise_scale, R_FLOOR)] * 3
-        sa = [max(n.attitude * noise_scale, R_FLOOR)] * 3 + [max(n.rates * noise_scale, R_FLOOR)] * 3
-        self._r = {"pos": np.array(sd) ** 2, "att": np.array(sa) ** 2}
+        self._r = _measurement_variances(profile, noise_scale)
         # State rows each message measures, in the message's order.
-        self._rows = {"pos": np.r_[0:3, 6:9], "att": np.r_[3:6, 9:12]}
-        # H only selects states: per update kind, the selected rows (in the measurement's order),
-        # the flat indices of the sub-block H P Hᵀ of P, R's diagonal and R as a matrix.
-        self._sel = {}
-        for k, rows in (("pos", self._rows["pos"]), ("att", self._rows["att"]),
-                        ("both", np.r_[self._rows["pos"], self._rows["att"]])):
-            r = np.r_[self._r["pos"], self._r["att"]] if k == "both" else self._r[k]
-            self._sel[k] = (rows, rows[:, None] * N + rows, r, np.diag(r))
+        self._rows = _ROWS
+        self._sel = _selections(self._r)
         self._Qc = np.diag([KINEMATIC_NOISE ** 2] * 6 + [ACCEL_NOISE ** 2] * 3 + [ANG_ACCEL_NOISE ** 2] * 3
                            + [DIST_ACCEL_NOISE ** 2] * 3 + [DIST_ANG_NOISE ** 2] * 3)
         self._Qc_gust = self._Qc.copy()
@@ -318,12 +353,6 @@ class StateEstimator:
         self._switches: list[tuple[int, float, tuple]] = []
         self._switch_seq = 0
         self._reset_prior()
-        # The compiled kernels (companion._native, the "native" core; None: the process's core) for the prediction
-        # sub-step and the update, in place on kf.x and kf.P; everything else here is the same either way.
-        from . import native
-        if native.kalman_native(core):
-            self._predict_step = types.MethodType(native.predict_step, self)
-            self._update = types.MethodType(native.update, self)
 
     # -- inputs ---------------------------------------------------------------------------
     def command_sent(self, F: float, rates: tuple[float, float, float], t_act: float | None = None) -> None:
@@ -408,13 +437,12 @@ class StateEstimator:
 
     # -- bookkeeping ------------------------------------------------------------------------
     def _submit(self, kind: str, t: float, values) -> bool:
-        try:
-            z = np.array(values, dtype=float)
-            t = float(t)
-        except (TypeError, ValueError):
+        m = _as_measurement(t, values)
+        if m is None:
             self.counters.rejected += 1
             return False
-        if z.shape != (6,) or not math.isfinite(t) or not all(map(math.isfinite, z.tolist())):
+        t, z = m
+        if not math.isfinite(t) or not all(map(math.isfinite, z.tolist())):
             self.counters.rejected += 1
             return False
         if self._pending and (t != self._pending_t or kind in self._pending):
@@ -747,3 +775,162 @@ class StateEstimator:
         Phi = self._I + Ah + 0.5 * (Ah @ Ah)
         kf.P = Phi @ kf.P @ Phi.T + Q
         self._xv[:] = x
+
+
+class NativeStateEstimator(StateEstimator):
+    """:class:`StateEstimator` compiled whole (``companion._native.NativeEstimator``, companion/native/src/estimator.rs):
+    the same public API and the same numbers (tests/test_native_estimator.py: equal to 1e-9 over recorded flights
+    with faults).  ``StateEstimator(...)`` makes one on the native core.
+
+    A subclass, so that ``isinstance`` holds and what is patched on the reference's pure methods (``dist_walk``)
+    applies to both; every method that touches the filter is overridden and the reference's bookkeeping
+    (``_submit``, ``_flush``, ...) is never run.  The numbers are estimator.py's module constants as they are when
+    the estimator is made.  ``kf.x``/``kf.P`` are copies of the compiled filter's (assigning ``kf.P`` or ``_xv[...]``
+    writes it, as on the reference), for tests."""
+
+    def __init__(self, profile: Profile, noise_scale: float = 1.0, act_sigma: float = 0.0, core: str | None = None):
+        from . import native
+        if not native.available():
+            raise RuntimeError(native.WHY_NOT)
+        self.profile = profile
+        self.m = profile.frame.mass
+        self.g = profile.frame.gravity
+        self.kw = tuple(float(k) for k in profile.rate_gain)
+        self._r = _measurement_variances(profile, noise_scale)
+        self._rows = _ROWS
+        self._sel = _selections(self._r)
+        self._nat = native._native.NativeEstimator(
+            mass=self.m, gravity=self.g, rate_gain=self.kw,
+            r_pos=tuple(self._r["pos"].tolist()), r_att=tuple(self._r["att"].tolist()),
+            kinematic_noise=KINEMATIC_NOISE, accel_noise=ACCEL_NOISE, ang_accel_noise=ANG_ACCEL_NOISE,
+            dist_accel_noise=DIST_ACCEL_NOISE, dist_ang_noise=DIST_ANG_NOISE, gust_accel_noise=GUST_ACCEL_NOISE,
+            unknown_accel_noise=UNKNOWN_ACCEL_NOISE, unknown_ang_accel_noise=UNKNOWN_ANG_ACCEL_NOISE,
+            max_step=MAX_STEP, act_quantum=ACT_QUANTUM, reinit_gap=REINIT_GAP, oosm_horizon=OOSM_HORIZON,
+            init_dist_sigma=tuple(INIT_DIST_SIGMA), gust_tau=GUST_TAU, gust_enter=GUST_ENTER, gust_hold=GUST_HOLD,
+            gust_move=GUST_MOVE, gust_move_n=GUST_MOVE_N, gust_move_sigma=GUST_MOVE_SIGMA, gust_exit=GUST_EXIT,
+            gust_avg_n=GUST_AVG_N, start_gusty=START_GUSTY, rate_loop_hz=RATE_LOOP_HZ, act_sigma=float(act_sigma))
+        self.kf = _NativeFilterView(self._nat)
+
+    # -- the reference's attributes -----------------------------------------------------------------------------
+    @property
+    def act_sigma(self) -> float:
+        return self._nat.act_sigma
+
+    @act_sigma.setter
+    def act_sigma(self, value: float) -> None:
+        self._nat.act_sigma = value
+
+    @property
+    def t(self) -> float | None:
+        return self._nat.t
+
+    @property
+    def input_known(self) -> bool:
+        return self._nat.input_known
+
+    @property
+    def gusty(self) -> bool:
+        return self._nat.gusty
+
+    @property
+    def counters(self) -> EstimatorCounters:
+        return EstimatorCounters(*self._nat.counters())
+
+    # -- inputs ---------------------------------------------------------------------------------------------------
+    def command_sent(self, F: float, rates: tuple[float, float, float], t_act: float | None = None) -> None:
+        self._nat.flush()      # first, as the reference, which only then reads the command
+        self._nat.command_sent(float(F), (float(rates[0]), float(rates[1]), float(rates[2])), t_act)
+
+    def input_unknown(self) -> None:
+        self._nat.input_unknown()
+
+    def update_position(self, t: float, pos, vel) -> bool:
+        ok = self._nat.update_position(t, pos, vel)
+        return self._submit_converted("pos", t, (*pos, *vel)) if ok is None else ok
+
+    def update_attitude(self, t: float, euler, rates) -> bool:
+        ok = self._nat.update_attitude(t, euler, rates)
+        return self._submit_converted("att", t, (*euler, *rates)) if ok is None else ok
+
+    def _submit_converted(self, kind: str, t, values) -> bool:
+        """What is not a number and two sequences of three numbers, converted as the reference's ``_submit`` does."""
+        m = _as_measurement(t, values)
+        if m is None:
+            self._nat.reject()
+            return False
+        return self._nat.submit(kind, m[0], tuple(m[1].tolist()))
+
+    # -- outputs --------------------------------------------------------------------------------------------------
+    @property
+    def ready(self) -> bool:
+        return self._nat.ready()
+
+    def state(self) -> VehicleState:
+        return VehicleState(*self._nat.state())
+
+    def state_at(self, t: float) -> VehicleState:
+        return VehicleState(*self._nat.state_at(t))
+
+    def std(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        return self._nat.std()
+
+    def omega_std(self) -> tuple[float, float, float]:
+        return self._nat.omega_std()
+
+    @property
+    def disturbance(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return self._nat.disturbance()
+
+    # -- the filter itself, for tests -----------------------------------------------------------------------------
+    @property
+    def _xv(self) -> "_NativeStateVector":
+        return _NativeStateVector(self._nat)
+
+    def _predict_step(self, h: float) -> None:
+        self._nat.predict_step(h)
+
+    def _update(self, z, rows, block, r, R):
+        """The reference's ``_update`` on the compiled filter's x and P (kalman.rs's kernel, as the filter runs it)."""
+        from . import native
+        x, P = self._nat.x()[:, 0].copy(), self._nat.p()
+        nis = native._native.update(x, P, np.ascontiguousarray(z, dtype=float), rows, r, R)
+        self._nat.set_x(x.tolist())
+        self._nat.set_p(P)
+        return nis
+
+
+class _NativeFilterView:
+    """``kf`` of a NativeStateEstimator: ``x`` (18, 1) and ``P`` (18, 18), fresh copies of the compiled filter's;
+    assigning ``P`` writes it."""
+    __slots__ = ("_nat",)
+
+    def __init__(self, nat):
+        self._nat = nat
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._nat.x()
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._nat.p()
+
+    @P.setter
+    def P(self, value) -> None:
+        self._nat.set_p(np.asarray(value, dtype=float))
+
+
+class _NativeStateVector:
+    """``_xv`` of a NativeStateEstimator: x as an (18,) vector; item assignment writes it into the compiled filter."""
+    __slots__ = ("_nat",)
+
+    def __init__(self, nat):
+        self._nat = nat
+
+    def __getitem__(self, key):
+        return self._nat.x()[:, 0][key]
+
+    def __setitem__(self, key, value) -> None:
+        x = self._nat.x()[:, 0]
+        x[key] = value
+        self._nat.set_x(x.tolist())

@@ -8,6 +8,8 @@
 //!
 //! This file is only the PyO3 glue; companion/law/native.py is its Python face.
 mod barriers;
+mod estimator;
+mod estimator_py;
 mod filter;
 mod kalman;
 mod kalman_py;
@@ -113,5 +115,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativePlan>()?;
     m.add("__doc__", "quadsafe's compiled hot path; companion/law/native.py is its Python face")?;
     kalman_py::register(m)?;
+    estimator_py::register(m)?;
     Ok(())
 }
