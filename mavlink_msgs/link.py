@@ -35,6 +35,10 @@ _HOT_ENCODERS = {30: "encode_attitude", 31: "encode_attitude_quaternion", 32: "e
                  82: "encode_set_attitude_target"}
 
 MAX_UDP_PEERS = 16   # udpin answers at most this many distinct senders (newest kept)
+# Frames sent together go out in datagrams of at most this many bytes, whole frames each (as PX4's mavlink module
+# and ArduPilot's UDP ports pack them; every MAVLink receiver parses several frames per datagram).  Below a
+# 1,500-byte Ethernet MTU less the IP and UDP headers, so a datagram is never fragmented on a real network.
+DATAGRAM_MAX = 1400
 
 
 @dataclass(slots=True)
@@ -107,6 +111,33 @@ def _hot_messages(data: bytes) -> list | None:
                                            compid)
         msgs.append(m)
     return msgs
+
+
+def routable_frames(data: bytes, system_id: int, keep: frozenset = frozenset()) -> list[bytes] | None:
+    """The frames of a datagram a router may forward on a header peek, before decoding anything: whole frames
+    from ``system_id`` with a good CRC, of a message id in the dialect and not in ``keep`` (ids the router must
+    read first).  None when the compiled codec is not built (everything is then decoded first)."""
+    if _codec is None:
+        return None
+    return [data[off:off + length] for off, length, kind, msgid, sysid, _c, _s, _g, crc_ok in _codec.peek(data)
+            if kind == 0 and crc_ok and sysid == system_id and msgid not in keep]
+
+
+def pack_datagrams(frames: list[bytes], limit: int = DATAGRAM_MAX) -> list[bytes]:
+    """Whole frames concatenated, in order, into datagrams of at most ``limit`` bytes (a frame longer than that
+    alone in its own)."""
+    out: list[bytes] = []
+    cur: list[bytes] = []
+    size = 0
+    for f in frames:
+        if cur and size + len(f) > limit:
+            out.append(b"".join(cur))
+            cur, size = [], 0
+        cur.append(f)
+        size += len(f)
+    if cur:
+        out.append(b"".join(cur))
+    return out
 
 
 def _reset_parser(p: mavlink.MAVLink) -> bool:
@@ -205,6 +236,14 @@ class Link:
     def recv(self, max_datagrams: int = 10_000) -> list[Received]:
         """Every message pending on the socket now (never blocks)."""
         out: list[Received] = []
+        for data, addr in self.recv_datagrams(max_datagrams):
+            self.decode(data, addr, out)
+        return out
+
+    def recv_datagrams(self, max_datagrams: int = 10_000) -> list[tuple[bytes, tuple | None]]:
+        """The datagrams (TCP: chunks) pending now, from the addresses this link accepts, not yet decoded
+        (:meth:`decode`): a router can forward on a header peek first (:func:`routable_frames`)."""
+        out: list[tuple[bytes, tuple | None]] = []
         if self.kind == "tcpin" and self.sock is None:
             self._accept()
             if self.sock is None:
@@ -232,7 +271,12 @@ class Link:
                 continue
             if self.kind == "udpin":
                 self._remember(addr)
-            self._parse(data, addr, out, stream=self.kind.startswith("tcp"))
+            out.append((data, addr))
+        return out
+
+    def decode(self, data: bytes, addr, out: list[Received]) -> list[Received]:
+        """A datagram from :meth:`recv_datagrams` decoded, its messages appended to ``out``."""
+        self._parse(data, addr, out, stream=self.kind.startswith("tcp"))
         return out
 
     def _parse(self, data: bytes, addr, out: list[Received], stream: bool) -> None:
@@ -327,6 +371,16 @@ class Link:
         data = self.encode(msg)
         self.send_bytes(data)
         return data
+
+    def send_frames(self, frames: list[bytes]) -> bool:
+        """Framed messages sent together: as few datagrams as hold them (:func:`pack_datagrams`).  One datagram
+        is one wake-up of the receiver: on this machine a sendto that wakes a waiting process costs ~60 µs
+        against ~6 µs when it does not (measured), so a tick's three telemetry frames in one datagram save
+        two of them at each hop.  False if any datagram was refused."""
+        ok = True
+        for data in pack_datagrams(frames):
+            ok = self.send_bytes(data) and ok
+        return ok
 
     def send_bytes(self, data: bytes) -> bool:
         """Send raw, already framed bytes (routing keeps them unchanged); False if the socket refused them (counted,

@@ -144,6 +144,11 @@ class Node:
         for link in self.links:
             link.send(msg)
 
+    def send_together(self, msgs: list) -> None:
+        """One tick's messages in one datagram per link (Link.send_frames), as PX4 packs its streams."""
+        for link in self.links:
+            link.send_frames([link.encode(m) for m in msgs])
+
     def say(self, severity: int, text: str) -> None:
         for m in statustext(severity, text):
             self.send(m)
@@ -269,11 +274,13 @@ class Node:
     def publish_tick(self) -> None:
         """Send the streams due at this tick and write the truth row."""
         k = self.v.ticks
+        due = []
         for mid, _ in STREAMS:
             n = self.intervals[mid]
             if n and k >= self.next_due[mid]:
                 self.next_due[mid] = k + n
-                self.send(self.build(mid))
+                due.append(self.build(mid))
+        self.send_together(due)
         if self.truth is not None:
             F, tau = self.v.applied
             self.truth.write(self.v.t, self.v.state, F, tau, self.v.last_command())
@@ -281,9 +288,8 @@ class Node:
 
     def resend_tick(self) -> None:
         """Lockstep: the waiting tick's telemetry again (same values, same stamps)."""
-        for mid in (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_SIM_STATE, MSG_LOCAL_POSITION_NED):
-            if self.intervals[mid]:
-                self.send(self.build(mid))
+        self.send_together([self.build(mid) for mid in (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_SIM_STATE,
+                                                        MSG_LOCAL_POSITION_NED) if self.intervals[mid]])
 
     # -- input ---------------------------------------------------------------------------
     def _for_us(self, msg) -> bool:

@@ -100,7 +100,7 @@ class Peer:
         self.parser = apm.MAVLink(None)
         self.parser.robust_parsing = True
         self.addr = None
-        self.rx: list[tuple[float, bytes, object]] = []   # (wall time, datagram, message)
+        self.rx: list[tuple[float, bytes, object]] = []   # (wall time, the message's frame as received, message)
 
     def frame(self, msg) -> bytes:
         data = msg.pack(self.enc)
@@ -131,9 +131,9 @@ class Peer:
                 msgs = self.parser.parse_buffer(data) or []
             except Exception:   # noqa: BLE001 - a peer must survive anything
                 msgs = []
-            for m in msgs:
+            for m in msgs:      # a datagram may carry several frames (the companion sends a wake-up's together)
                 if m.get_type() != "BAD_DATA":
-                    self.rx.append((now, data, m))
+                    self.rx.append((now, bytes(m.get_msgbuf()), m))
 
     def of(self, kind: str, since: float = -math.inf):
         return [(t, d, m) for t, d, m in self.rx if t >= since and m.get_type() == kind]

@@ -336,3 +336,49 @@ def test_tcpin_accepts_a_new_client_after_the_first_disconnects():
                 srv.wait(0.1)
                 srv.recv()
             assert srv.sock is None
+
+
+def test_frames_sent_together_share_datagrams_within_the_limit_and_arrive_unchanged():
+    """Link.send_frames: whole frames, in order, as few datagrams of <= DATAGRAM_MAX bytes as hold them."""
+    from mavlink_msgs.link import DATAGRAM_MAX, pack_datagrams
+    frames = [bytes([0xFD]) + bytes([i]) * (200 + i) for i in range(12)]
+    dgrams = pack_datagrams(frames)
+    assert b"".join(dgrams) == b"".join(frames)
+    # 201 + ... + 206 = 1,221 bytes fit; a 207th would make 1,428 > 1,400: six frames, then the other six
+    assert [len(d) for d in dgrams] == [sum(range(201, 207)), sum(range(207, 213))]
+    assert pack_datagrams([b"x" * (DATAGRAM_MAX + 5)]) == [b"x" * (DATAGRAM_MAX + 5)]   # never cut
+    with Link("udpin:127.0.0.1:0") as rx:
+        port = rx.local_address[1]
+        with Link(f"udpout:127.0.0.1:{port}") as tx:
+            msgs = [M.heartbeat(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4)] + [cmd(p=0.01 * i) for i in range(5)]
+            sent = [tx.encode(m) for m in msgs]
+            assert tx.send_frames(sent)
+            settle(rx)
+            dg = rx.recv_datagrams()
+            assert len(dg) == 1                               # one datagram, one wake-up of the receiver
+            got = rx.decode(*dg[0], [])
+            assert [r.raw for r in got] == sent
+
+
+def test_routable_frames_are_exactly_the_bound_systems_good_frames():
+    """The header-peek route (companion/runtime/process.py _route_vehicle) forwards what the core would: the
+    bound system's whole frames with a good CRC and a known id, nothing it must read first, nothing else."""
+    from mavlink_msgs import link as link_mod
+    if link_mod._codec is None:
+        pytest.skip("the compiled codec is not built: everything is decoded before it is forwarded")
+    mine, other = mavlink.MAVLink(None, srcSystem=1, srcComponent=1), mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+
+    def fr(enc, m):
+        b = bytes(m.pack(enc))
+        enc.seq = (enc.seq + 1) % 256
+        return b
+    att = fr(mine, mavlink.MAVLink_attitude_message(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+    hb_ = fr(mine, hb())
+    ts = fr(mine, mavlink.MAVLink_timesync_message(5, 6))
+    foreign = fr(other, mavlink.MAVLink_attitude_message(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+    bad_crc = bytearray(fr(mine, mavlink.MAVLink_attitude_message(11, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0)))
+    bad_crc[-1] ^= 0xFF
+    data = b"junk" + att + hb_ + ts + foreign + bytes(bad_crc) + att[:9]      # ... and a truncated tail
+    routed = link_mod.routable_frames(data, 1, frozenset({mavlink.MAVLINK_MSG_ID_TIMESYNC}))
+    assert routed == [att, hb_]
+    assert link_mod.routable_frames(data, 7) == [foreign]

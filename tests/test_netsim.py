@@ -40,8 +40,10 @@ def test_a_flight_through_a_faulty_network_is_the_same_flight_every_time():
 def test_through_loss_and_jitter_late_samples_are_fused_and_unpaired_stamps_still_tick():
     """10 % loss and 20 ms of jitter each way at 250 Hz: most samples come behind a newer one (fused out of
     sequence, not dropped), and many stamps lose their pair (a half lost or overtaken).  Waiting for pairs
-    answered 43 % of the ticks (28 % in a real-time run); a newer stamp ticking on what was fused, 63 %."""
-    r = netsim.fly(lateral(6.0), faults=both(loss=0.1, delay=0.005, jitter=0.02), fault_seed=1, seed=1)
+    answered 43 % of the ticks (28 % in a real-time run); a newer stamp ticking on what was fused, 63 %.  Pairs
+    split only where each message is its own datagram (a router forwarding message by message, as MAVProxy): the
+    bundled plant packs a tick in one."""
+    r = netsim.fly(lateral(6.0), faults=both(loss=0.1, delay=0.005, jitter=0.02), fault_seed=1, seed=1, packed=False)
     assert r.late_fused > 0.5 * r.ticks, (r.late_fused, r.ticks)
     assert r.safe_sent > 0.55 * r.ticks, (r.safe_sent, r.ticks)
 

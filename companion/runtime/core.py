@@ -346,7 +346,9 @@ class CompanionCore:
         return VehicleView(self.dialect, self.armed, airborne)
 
     # -- from the vehicle ----------------------------------------------------------------------
-    def from_vehicle(self, msg, raw: bytes, now: float) -> list[Out]:
+    def from_vehicle(self, msg, raw: bytes, now: float, forwarded: bool = False) -> list[Out]:
+        """A message from the vehicle link; ``forwarded``: the shell has already routed its bytes to the ground
+        on a header peek (CompanionProcess._route_vehicle), so it is not forwarded again."""
         mtype = msg.get_type()
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
         autopilot_hb = (mtype == "HEARTBEAT" and comp == COMP_AUTOPILOT
@@ -366,7 +368,7 @@ class CompanionCore:
         if mtype == "TIMESYNC" and msg.tc1 != 0 and msg.ts1 in self._timesync_sent:
             self.clock.round_trip(now, now - self._timesync_sent.pop(msg.ts1))
             return bind                      # the answer to our own request: not the ground's
-        out = [Out(GROUND, raw=raw)] + bind
+        out = bind if forwarded else [Out(GROUND, raw=raw)] + bind
         self.counters.to_ground += 1
         if not self.bound or (comp != COMP_AUTOPILOT and mtype != "FILE_TRANSFER_PROTOCOL"):
             return out                       # forwarded; the filter reads only the bound autopilot

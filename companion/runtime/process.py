@@ -31,7 +31,7 @@ from pathlib import Path
 
 from mavlink_msgs.attitude import rotmat_to_euler
 from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
-from mavlink_msgs.link import Link, frame, wait_any
+from mavlink_msgs.link import Link, frame, routable_frames, wait_any
 from mavlink_msgs.profile import ProfileError, _num, check_keys
 from mavlink_msgs.tlog import TlogWriter
 
@@ -52,6 +52,8 @@ GROUND_BATCH = 64
 # second (measured beside ArduCopter: 19 safe commands for 1,211 nominals), and the turn's own length read as
 # "telemetry silent".
 VEHICLE_BATCH = 256
+# Read by the core before anything is forwarded: TIMESYNC (111), whose answers to our own requests stay with us.
+ROUTE_KEEP = frozenset({mavlink.MAVLINK_MSG_ID_TIMESYNC})
 BAD_INPUT_KINDS = ("bad_data", "truncated", "unknown", "foreign", "bad_signature", "replayed", "unsigned")
 
 
@@ -112,9 +114,12 @@ class CompanionProcess:
         self.safe_send_failures = 0         # safe commands the vehicle link's socket refused (said, not only counted)
         self._next_send_say = 0.0
         self._commanding_said = False
+        self._to_ground: list[bytes] = []   # this wake-up's frames for the ground links (flush_ground)
         self.running = True
 
     def dispatch(self, outs) -> None:
+        """Send the core's outputs: to the vehicle at once; to the ground into ``_to_ground``, sent together by
+        :meth:`flush_ground` (one datagram per ground link where they fit, not one per forwarded frame)."""
         for o in outs:
             try:
                 data = out_bytes(self.core, self.encoder, o)
@@ -130,8 +135,13 @@ class CompanionProcess:
                         and o.msg.get_type() == "SET_ATTITUDE_TARGET":
                     self._safe_send_failed()
             else:
-                for g in self.ground:
-                    g.send_bytes(data)
+                self._to_ground.append(data)
+
+    def flush_ground(self) -> None:
+        if self._to_ground:
+            frames, self._to_ground = self._to_ground, []
+            for g in self.ground:
+                g.send_frames(frames)
 
     def _safe_send_failed(self) -> None:
         """A safe command the socket would not take: the vehicle keeps flying its previous one, so say it (at most
@@ -148,10 +158,13 @@ class CompanionProcess:
         wait_any(links, timeout)
         now = time.monotonic()
         tlog = self.tlog
-        for r in self.vehicle.recv(VEHICLE_BATCH):
-            if tlog:
-                tlog.write(r.raw)
-            self.dispatch(self._guarded(self.core.from_vehicle, r, now))
+        dgrams = self.vehicle.recv_datagrams(VEHICLE_BATCH)
+        routed = self._route_vehicle(dgrams)
+        for data, addr in dgrams:
+            for r in self.vehicle.decode(data, addr, []):
+                if tlog:
+                    tlog.write(r.raw)
+                self.dispatch(self._guarded(self.core.from_vehicle, r, now, r.raw in routed))
             if self.vehicle.locked is None and self.core.bound and r.msg.get_type() == "HEARTBEAT" \
                     and r.msg.get_srcSystem() == self.core.system_id \
                     and r.msg.get_srcComponent() == COMP_AUTOPILOT and r.addr is not None:
@@ -161,6 +174,9 @@ class CompanionProcess:
                 if tlog:
                     tlog.write(r.raw)
                 self.dispatch(self._guarded(self.core.from_ground, r, now, role, r.signed))
+        # The wake-up's forwards first, in one datagram: a commander answering this telemetry waits for it (and
+        # the vehicle's next command for that answer); one send then costs the decision ~60 µs, three cost 180.
+        self.flush_ground()
         self.dispatch(self.core.decide(time.monotonic()))
         self.dispatch(self.core.tick(time.monotonic()))
         if not self._commanding_said and self.core.counters.safe_sent:
@@ -176,9 +192,30 @@ class CompanionProcess:
                 for rec, hold, state in self.core.new_records:
                     self.records.write(rec, hold, state)
             self.core.new_records.clear()
+        self.flush_ground()
         if now >= self._next_report:
             self._next_report = now + REPORT_PERIOD
             self.report()
+
+    def _route_vehicle(self, dgrams) -> set[bytes]:
+        """Forward the bound vehicle's frames on a header peek, before anything is decoded (issue 14: routed as
+        raw bytes, decoded only where something needs it): the ground's telemetry does not wait for our parsing,
+        the estimator or the decision.  Exactly the frames the core would forward (CompanionCore.from_vehicle):
+        the bound system's, good CRC, in the dialect, TIMESYNC aside (our own requests' answers stay here).  Not
+        on a signed or TCP vehicle link (signatures and stream reassembly come with decoding): there the core
+        forwards after decoding, as before.  Returns the frames routed (the core is told, and does not again)."""
+        v = self.vehicle
+        if not dgrams or not self.core.bound or v.signatures is not None or v.kind.startswith("tcp"):
+            return set()
+        routed: list[bytes] = []
+        for data, _addr in dgrams:
+            frames = routable_frames(data, self.core.system_id, ROUTE_KEEP)
+            if frames is None:
+                return set()                 # no compiled codec: the core forwards what it decodes
+            routed += frames
+        self._to_ground += routed
+        self.flush_ground()
+        return set(routed)
 
     def _guarded(self, handler, r, now: float, *args) -> list:
         """One message through the core.  A message the core fails on (a bug, or input nobody foresaw) is

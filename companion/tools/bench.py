@@ -360,6 +360,20 @@ def _udp(port: int = 0) -> socket.socket:
     return s
 
 
+def _position_stamp(data: bytes) -> int | None:
+    """time_boot_ms of the LOCAL_POSITION_NED (id 32) in a forwarded datagram, by its header alone (MAVLink 2;
+    the stamp is the payload's first field): the measuring side must not spend a parse on every datagram."""
+    i = 0
+    while i + 12 <= len(data):
+        if data[i] != 0xFD:
+            return None
+        plen = data[i + 1]
+        if data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16 == 32:
+            return int.from_bytes(data[i + 10:i + 14], "little")
+        i += 12 + plen + (13 if data[i + 2] & 1 else 0)
+    return None
+
+
 def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: float = 0.6) -> dict:
     """Commands at ``rate_hz`` through relay ``kind`` to a fake vehicle replaying the flight's telemetry."""
     vsock, gsock = _udp(), _udp()
@@ -395,6 +409,8 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
         next_tlm = next_cmd = next_hb = t_start
         ti, k = 0, 0
         sent_t: dict[int, float] = {}      # seq -> send time (measured commands only)
+        tlm_sent: dict[int, float] = {}    # time_boot_ms -> send time of that tick's telemetry (pass-through)
+        tlm_lat: list[float] = []
         pending: dict[int, int] = {}       # residue -> seq
         superseded = 0
         lat: list[float] = []
@@ -412,9 +428,12 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
                     vsock.sendto(fl.heartbeat, vpeer)
                     next_hb += 1.0
                 while now >= next_tlm and ti < len(ticks):
-                    for raw in ticks[ti].tlm:
-                        vsock.sendto(raw, vpeer)
+                    # A tick's telemetry in one datagram, as the plant, PX4 and ArduPilot send it (link.send_frames)
                     cur_ms = int(round(ticks[ti].state.t * 1000))
+                    ts = pc()
+                    vsock.sendto(b"".join(ticks[ti].tlm), vpeer)
+                    if ts >= t_measure:
+                        tlm_sent[cur_ms] = ts
                     ti += 1
                     next_tlm += tick_dt
                 while now >= next_cmd:
@@ -434,32 +453,36 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
             else:
                 timeout = 0.01
             r, _, _ = select.select([vsock, gsock], [], [], timeout)
-            if vsock in r:
-                while True:
-                    try:
-                        data = vsock.recv(65535)
-                    except BlockingIOError:
-                        break
-                    ta = pc()
-                    for m in vparser.parse_buffer(data) or []:
-                        if m.get_type() != "SET_ATTITUDE_TARGET":
-                            continue
-                        outputs += 1
-                        res = int(round(m.body_yaw_rate / SEQ_SCALE)) - 1
-                        seq = pending.pop(res, None)
-                        if seq is not None:
-                            lat.append(ta - sent_t[seq])
-                            # Older nominals still waiting were superseded: the companion answers at most one
-                            # per telemetry tick with the newest it has (issue 11's measured rule).
-                            for key in [r_ for r_, k_ in pending.items() if k_ < seq]:
-                                del pending[key]
-                                superseded += 1
-            if gsock in r:
-                while True:
-                    try:
-                        gsock.recv(65535)
-                    except BlockingIOError:
-                        break
+            # Both sockets drained and stamped before anything is parsed: neither direction's figure carries
+            # the measuring side's work on the other.
+            got = []
+            for sock in (vsock, gsock):
+                if sock in r:
+                    while True:
+                        try:
+                            data = sock.recv(65535)
+                        except BlockingIOError:
+                            break
+                        got.append((pc(), sock is vsock, data))
+            for ta, to_vehicle, data in got:
+                if not to_vehicle:
+                    ms = _position_stamp(data)
+                    if ms is not None and ms in tlm_sent:
+                        tlm_lat.append(ta - tlm_sent.pop(ms))
+                    continue
+                for m in vparser.parse_buffer(data) or []:
+                    if m.get_type() != "SET_ATTITUDE_TARGET":
+                        continue
+                    outputs += 1
+                    res = int(round(m.body_yaw_rate / SEQ_SCALE)) - 1
+                    seq = pending.pop(res, None)
+                    if seq is not None:
+                        lat.append(ta - sent_t[seq])
+                        # Older nominals still waiting were superseded: the companion answers at most one
+                        # per telemetry tick with the newest it has (issue 11's measured rule).
+                        for key in [r_ for r_, k_ in pending.items() if k_ < seq]:
+                            del pending[key]
+                            superseded += 1
     finally:
         proc.terminate()
         try:
@@ -470,7 +493,13 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
         vsock.close()
         gsock.close()
     n = len(sent_t)
-    out = {"relay": kind, "rate_hz": rate_hz, "seconds": seconds, "sent": n, "answered": len(lat),
+    if tlm_lat:
+        s = sorted(tlm_lat)
+        tlm = {"p50_us": statistics.median(s) * 1e6, "p99_us": s[min(len(s) - 1, int(0.99 * len(s)))] * 1e6,
+               "n": len(s)}
+    else:
+        tlm = {"n": 0}
+    out = {"relay": kind, "passthrough": tlm, "rate_hz": rate_hz, "seconds": seconds, "sent": n, "answered": len(lat),
            "superseded": superseded, "lost": n - len(lat) - superseded,
            "late": sum(1 for x in lat if x > LATE_S), "outputs": outputs}
     if lat:
@@ -703,9 +732,12 @@ def run(args) -> dict:
                 print(f"   native core: not built ({native.WHY_NOT}); the companion runs the python core")
     if "latency" in parts:
         out["latency"] = []
-        print(f"\n2. latency added over loopback, command -> vehicle (µs), {args.seconds:g} s per run")
+        print(f"\n2. latency added over loopback (µs), {args.seconds:g} s per run: command -> vehicle, and the "
+              f"vehicle's telemetry -> commander (pass-through; one datagram per 250 Hz tick, as the plant, PX4 and "
+              f"ArduPilot pack it)")
         print(f"   {'relay':10s} {'rate':>6s} {'sent':>6s} {'super':>6s} {'lost':>5s} {'late':>5s} {'p50':>8s} "
-              f"{'p99':>8s} {'max':>8s}   (super: superseded by a newer nominal answered within the tick)")
+              f"{'p99':>8s} {'max':>8s} {'tlm p50':>8s} {'tlm p99':>8s}   (super: superseded by a newer nominal "
+              f"answered within the tick)")
         for rate in (250.0, 1000.0):
             row = {}
             for kind in ("raw", "pymavlink", "companion"):
@@ -713,14 +745,21 @@ def run(args) -> dict:
                 r = latency_run(kind, rate, args.seconds, fl)
                 out["latency"].append(r)
                 row[kind] = r
+                pt = r["passthrough"]
                 print(f"   {kind:10s} {rate:6.0f} {r['sent']:6d} {r['superseded']:6d} {r['lost']:5d} {r['late']:5d} "
-                      f"{r.get('p50_us', math.nan):8.0f} {r.get('p99_us', math.nan):8.0f} {r.get('max_us', math.nan):8.0f}")
-            c, b = row["companion"], row["pymavlink"]
+                      f"{r.get('p50_us', math.nan):8.0f} {r.get('p99_us', math.nan):8.0f} {r.get('max_us', math.nan):8.0f} "
+                      f"{pt.get('p50_us', math.nan):8.0f} {pt.get('p99_us', math.nan):8.0f}")
+            c, b, w = row["companion"], row["pymavlink"], row["raw"]
             if "p50_us" in c and "p50_us" in b:
                 ratio = {q: c[q] / b[q] for q in ("p50_us", "p99_us", "max_us")}
                 out.setdefault("latency_ratio_companion_vs_pymavlink", {})[f"{rate:g}"] = ratio
-                print(f"   companion / bare pymavlink relay at {rate:g} Hz: p50 x{ratio['p50_us']:.2f}, "
-                      f"p99 x{ratio['p99_us']:.2f}, max x{ratio['max_us']:.2f} (goal <= 1.5)")
+                print(f"   filtered commands, companion / bare pymavlink relay at {rate:g} Hz: p50 x{ratio['p50_us']:.2f}, "
+                      f"p99 x{ratio['p99_us']:.2f}, max x{ratio['max_us']:.2f} (goal: p50 <= 1.0)")
+            if "p50_us" in c["passthrough"] and "p50_us" in w["passthrough"]:
+                ratio = {q: c["passthrough"][q] / w["passthrough"][q] for q in ("p50_us", "p99_us")}
+                out.setdefault("passthrough_ratio_companion_vs_raw", {})[f"{rate:g}"] = ratio
+                print(f"   pass-through telemetry, companion / raw UDP forwarding at {rate:g} Hz: "
+                      f"p50 x{ratio['p50_us']:.2f}, p99 x{ratio['p99_us']:.2f} (goal: p50 <= 1.5)")
     if "sweep" in parts:
         rates = [float(x) for x in args.rates.split(",")]
         sweep, best = [], None

@@ -28,7 +28,7 @@ import io
 from dataclasses import dataclass, field
 
 from mavlink_msgs.dialect import COMP_ONBOARD_COMPUTER, mavlink, new_encoder
-from mavlink_msgs.link import LinkStats, frame
+from mavlink_msgs.link import LinkStats, frame, pack_datagrams
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import Scenario
 from plant.node import KEEPALIVE_S, MSG_HEARTBEAT, RESEND_S, Node
@@ -98,13 +98,23 @@ class _Truth:
 class _Wire:
     """The plant's link: frames what the node sends and hands the bytes on, at the physics time it is sent."""
 
-    def __init__(self, deliver):
+    def __init__(self, deliver, packed: bool = True):
         self.encoder = new_encoder(PLANT_SYSTEM, PLANT_COMPONENT)
         self.deliver = deliver
+        self.packed = packed
         self.stats = LinkStats()
 
+    def encode(self, msg) -> bytes:
+        return frame(self.encoder, msg)
+
     def send(self, msg) -> None:
-        self.deliver(frame(self.encoder, msg))
+        self.deliver(self.encode(msg))
+
+    def send_frames(self, frames: list[bytes]) -> None:
+        # packed: as the real link packs a tick's telemetry (Link.send_frames); else a datagram per frame, as a
+        # router forwarding message by message (MAVProxy) delivers them
+        for data in pack_datagrams(frames) if self.packed else frames:
+            self.deliver(data)
 
     def recv(self):
         return []
@@ -150,12 +160,13 @@ def _decode(parser: mavlink.MAVLink, data: bytes) -> list:
 
 def fly(scn: Scenario, *, faults: dict[str, Faults] | None = None, fault_seed: int = 1, seed: int | None = None,
         rate_hz: float = 250.0, noise: float | None = None, cpu: Cpu = Cpu(), timeout: float | None = None,
-        progress=None) -> NetResult:
+        progress=None, packed: bool = True) -> NetResult:
     """Fly ``scn`` through plant + companion + pilot in virtual time; judged on the plant's truth.
 
     ``faults``: per direction (:data:`.faultproxy.AB` plant → companion, :data:`.faultproxy.BA` back), as the
     fault proxy between them with ``fault_seed``; ``seed``, ``noise``: the plant's (default the scenario's);
-    ``timeout``: virtual s before the flight is stopped (default the scenario's duration + 30)."""
+    ``timeout``: virtual s before the flight is stopped (default the scenario's duration + 30); ``packed``: the
+    plant sends a tick's telemetry in one datagram (as it does), else one datagram per message (through MAVProxy)."""
     profile = load_profile(scn.profile)
     check_events(scn, profile)
     noise = scn.noise if noise is None else noise
@@ -169,7 +180,7 @@ def fly(scn: Scenario, *, faults: dict[str, Faults] | None = None, fault_seed: i
         net.push(AB, data, now if t0 is None else t0 + vehicle.t)
 
     truth = _Truth()
-    node = Node(vehicle, [_Wire(plant_sends)], truth=truth, log=io.StringIO(),
+    node = Node(vehicle, [_Wire(plant_sends, packed)], truth=truth, log=io.StringIO(),
                 start_on_setpoint=vehicle.autopilot.armed)
     cfg = CoreConfig(param_writes="unsigned")   # the pilot's barrier events come as the operator's PARAM_SETs
     core = make_core(profile, cfg, scn.barriers, noise_scale=1.0 if noise else 0.0)
@@ -218,13 +229,13 @@ def fly(scn: Scenario, *, faults: dict[str, Faults] | None = None, fault_seed: i
             for data in to_comp.take(now, VEHICLE):
                 for msg in _decode(parse_comp_v, data):
                     n += 1
-                    outs += core.from_vehicle(msg, data, now)
+                    outs += core.from_vehicle(msg, bytes(msg.get_msgbuf()), now)
             for data in to_comp.take(now, COMMANDER, GROUND_BATCH) + to_comp.take(now, GCS, GROUND_BATCH):
                 for msg in _decode(parse_comp_g, data):
                     n += 1
                     role = GCS if msg.get_type() == "PARAM_SET" and msg.target_component == COMP_ONBOARD_COMPUTER \
                         else COMMANDER
-                    outs += core.from_ground(msg, data, now, role)
+                    outs += core.from_ground(msg, bytes(msg.get_msgbuf()), now, role)
             t = now + cpu.wake + n * cpu.per_message
             decided = core.decide(t)
             t_send = t + cpu.command * sum(1 for o in decided if o.msg is not None
