@@ -113,14 +113,16 @@ def _hot_messages(data: bytes) -> list | None:
     return msgs
 
 
-def routable_frames(data: bytes, system_id: int, keep: frozenset = frozenset()) -> list[bytes] | None:
+def routable_frames(data: bytes, system_id: int, keep: frozenset = frozenset(),
+                    unsigned_only: bool = False) -> list[bytes] | None:
     """The frames of a datagram a router may forward on a header peek, before decoding anything: whole frames
     from ``system_id`` with a good CRC, of a message id in the dialect and not in ``keep`` (ids the router must
-    read first).  None when the compiled codec is not built (everything is then decoded first)."""
+    read first); ``unsigned_only``: not signed ones either (a link that checks signatures checks those first).
+    None when the compiled codec is not built (everything is then decoded first)."""
     if _codec is None:
         return None
-    return [data[off:off + length] for off, length, kind, msgid, sysid, _c, _s, _g, crc_ok in _codec.peek(data)
-            if kind == 0 and crc_ok and sysid == system_id and msgid not in keep]
+    return [data[off:off + length] for off, length, kind, msgid, sysid, _c, _s, signed, crc_ok in _codec.peek(data)
+            if kind == 0 and crc_ok and sysid == system_id and msgid not in keep and not (signed and unsigned_only)]
 
 
 def pack_datagrams(frames: list[bytes], limit: int = DATAGRAM_MAX) -> list[bytes]:

@@ -137,10 +137,18 @@ def is_stop_target(msg) -> bool:
 def nonfinite_fields(msg) -> list[str]:
     """Names of float fields of a decoded message that are NaN or infinite (arrays included)."""
     bad = []
-    for name in msg.get_fieldnames():
+    isfinite = math.isfinite
+    for name in msg.get_fieldnames():      # every telemetry message of every reader: plain loops, no generators
         v = getattr(msg, name)
-        vals = v if isinstance(v, (list, tuple)) else (v,)
-        if any(isinstance(x, float) and not math.isfinite(x) for x in vals):
+        if type(v) is float:
+            if not isfinite(v):
+                bad.append(name)
+        elif isinstance(v, (list, tuple)):
+            for x in v:
+                if isinstance(x, float) and not isfinite(x):
+                    bad.append(name)
+                    break
+        elif isinstance(v, float) and not isfinite(v):
             bad.append(name)
     return bad
 

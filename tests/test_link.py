@@ -382,3 +382,17 @@ def test_routable_frames_are_exactly_the_bound_systems_good_frames():
     routed = link_mod.routable_frames(data, 1, frozenset({mavlink.MAVLINK_MSG_ID_TIMESYNC}))
     assert routed == [att, hb_]
     assert link_mod.routable_frames(data, 7) == [foreign]
+
+
+def test_a_link_that_checks_signatures_routes_only_unsigned_frames_on_a_peek():
+    from mavlink_msgs import link as link_mod
+    from mavlink_msgs.signing import enable_outgoing
+    if link_mod._codec is None:
+        pytest.skip("the compiled codec is not built")
+    plain, signed = mavlink.MAVLink(None, srcSystem=1, srcComponent=1), mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    enable_outgoing(signed, b"k" * 32, 0)
+    a = bytes(mavlink.MAVLink_attitude_message(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(plain))
+    b = bytes(mavlink.MAVLink_attitude_message(11, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(signed))
+    assert b[2] & 1                                              # b carries a signature
+    assert link_mod.routable_frames(a + b, 1) == [a, b]
+    assert link_mod.routable_frames(a + b, 1, unsigned_only=True) == [a]

@@ -201,15 +201,16 @@ class CompanionProcess:
         """Forward the bound vehicle's frames on a header peek, before anything is decoded (issue 14: routed as
         raw bytes, decoded only where something needs it): the ground's telemetry does not wait for our parsing,
         the estimator or the decision.  Exactly the frames the core would forward (CompanionCore.from_vehicle):
-        the bound system's, good CRC, in the dialect, TIMESYNC aside (our own requests' answers stay here).  Not
-        on a signed or TCP vehicle link (signatures and stream reassembly come with decoding): there the core
-        forwards after decoding, as before.  Returns the frames routed (the core is told, and does not again)."""
+        the bound system's, good CRC, in the dialect, TIMESYNC aside (our own requests' answers stay here).  With
+        a signing key, signed frames are checked first (decoded); a vehicle link that requires signatures, or a
+        TCP one (stream reassembly), is not routed on a peek at all: there the core forwards after decoding, as
+        before.  Returns the frames routed (the core is told, and does not again)."""
         v = self.vehicle
-        if not dgrams or not self.core.bound or v.signatures is not None or v.kind.startswith("tcp"):
+        if not dgrams or not self.core.bound or v.require_signed or v.kind.startswith("tcp"):
             return set()
         routed: list[bytes] = []
         for data, _addr in dgrams:
-            frames = routable_frames(data, self.core.system_id, ROUTE_KEEP)
+            frames = routable_frames(data, self.core.system_id, ROUTE_KEEP, unsigned_only=v.signatures is not None)
             if frames is None:
                 return set()                 # no compiled codec: the core forwards what it decodes
             routed += frames
@@ -234,10 +235,10 @@ class CompanionProcess:
         the ground when it grows, at most once a second."""
         if now < self._next_bad_say:
             return
+        self._next_bad_say = now + STATUSTEXT_MIN_GAP       # looked at once a second, said when it grew
         b = self.bad_input()
         if b != self._bad_said:
             self._bad_said = b
-            self._next_bad_say = now + STATUSTEXT_MIN_GAP
             self.dispatch(self.core._say(mavlink.MAV_SEVERITY_WARNING, "input dropped: " + _bad_text(b)))
 
     def bad_input(self) -> dict[str, int]:
