@@ -155,21 +155,23 @@ class CompanionProcess:
 
     def step(self, timeout: float = 0.01) -> None:
         links = [self.vehicle, *self.ground]
-        wait_any(links, timeout)
+        ready = wait_any(links, timeout)       # only those are read: an empty recv costs a raised exception each
         now = time.monotonic()
         tlog = self.tlog
-        dgrams = self.vehicle.recv_datagrams(VEHICLE_BATCH)
+        dgrams = self.vehicle.recv_datagrams(VEHICLE_BATCH) if self.vehicle in ready else []
         routed = self._route_vehicle(dgrams)
         for data, addr in dgrams:
             for r in self.vehicle.decode(data, addr, []):
                 if tlog:
                     tlog.write(r.raw)
                 self.dispatch(self._guarded(self.core.from_vehicle, r, now, r.raw in routed))
-            if self.vehicle.locked is None and self.core.bound and r.msg.get_type() == "HEARTBEAT" \
-                    and r.msg.get_srcSystem() == self.core.system_id \
-                    and r.msg.get_srcComponent() == COMP_AUTOPILOT and r.addr is not None:
-                self.vehicle.lock(r.addr)       # a udpin vehicle link: from now on only the vehicle's address
+                if self.vehicle.locked is None and self.core.bound and r.msg.get_type() == "HEARTBEAT" \
+                        and r.msg.get_srcSystem() == self.core.system_id \
+                        and r.msg.get_srcComponent() == COMP_AUTOPILOT and r.addr is not None:
+                    self.vehicle.lock(r.addr)   # a udpin vehicle link: from now on only the vehicle's address
         for g, role in zip(self.ground, self.roles):
+            if g not in ready:
+                continue
             for r in g.recv(GROUND_BATCH):
                 if tlog:
                     tlog.write(r.raw)
@@ -306,14 +308,19 @@ class RecordLog:
         self.f.write(",".join(cols) + "\n")
 
     def write(self, rec, hold: str, state) -> None:
+        # Every decision, so one C-level repr per float and one join (41 µs a row as separate f-strings).
+        rp = repr
         by_kind = {b.kind: b for b in rec.barriers}
-        vals = [repr(float(rec.t)), *(repr(float(v)) for v in rec.nominal), *(repr(float(v)) for v in rec.safe), rec.thrust_status,
-                rec.torque_status, str(int(rec.intervened)), f"{rec.solve_time * 1e6:.1f}", hold]
-        # The estimate the filter saw (for the Kalman-vs-truth figures).
-        vals += [repr(float(v)) for v in (*state.pos, *state.vel, *rotmat_to_euler(state.R), *state.omega)]
+        head = (rec.t, *rec.nominal, *rec.safe)
+        est = (*state.pos, *state.vel, *rotmat_to_euler(state.R), *state.omega)   # what the filter saw
+        vals = [*map(rp, map(float, head)), rec.thrust_status, rec.torque_status, "1" if rec.intervened else "0",
+                f"{rec.solve_time * 1e6:.1f}", hold, *map(rp, map(float, est))]
         for kind in KIND_CODES:
             b = by_kind.get(kind)
-            vals += [repr(float(b.h)), repr(float(b.margin)), str(int(b.relaxed))] if b else ["", "", ""]
+            if b is None:
+                vals += ("", "", "")
+            else:
+                vals += (rp(float(b.h)), rp(float(b.margin)), "1" if b.relaxed else "0")
         self.f.write(",".join(vals) + "\n")
 
     def close(self) -> None:
