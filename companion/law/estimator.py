@@ -78,6 +78,12 @@ overshoot is 0.4 mm (k = 1: 1.9 mm) and velocity 0.2 mm/s, same seeds (README, "
 Cost: ≈40 µs per tick in a tight loop, ≈65 µs inside the bench's replay (two messages, one fused
 update, state(), std()), against ≈80 / ≈110 µs with filterpy's generic ``update`` (full H products,
 an explicit inverse, copies of x, P and z) and a Q recomputed whenever dt changed in its last bit.
+
+Compiled (issue 14): on the native core ``StateEstimator(...)`` makes a ``NativeStateEstimator``, this estimator
+ported whole to Rust (companion/native/src/estimator.rs; the class below stays the reference, and pure Python on
+the python core).  Replaying ``bench.record_flight(3000)``'s telemetry, both cores in the same run (on a machine
+where the reference's tick took ≈100 µs, not the ≈65 above): a tick (two messages, state(), std()) 98–101 →
+8.1–8.4 µs median, ``state_at(t + 0.003)`` 35–36 → 3.9 µs.
 """
 from __future__ import annotations
 
@@ -311,7 +317,6 @@ class StateEstimator:
         self.g = profile.frame.gravity
         self.kw = tuple(float(k) for k in profile.rate_gain)
         self._r = _measurement_variances(profile, noise_scale)
-        # State rows each message measures, in the message's order.
         self._rows = _ROWS
         self._sel = _selections(self._r)
         self._Qc = np.diag([KINEMATIC_NOISE ** 2] * 6 + [ACCEL_NOISE ** 2] * 3 + [ANG_ACCEL_NOISE ** 2] * 3

@@ -8,6 +8,9 @@
 //! Pure Rust, no PyO3: estimator_py.rs is the glue.  Every number (noise, horizons, gust rule, rate-loop rate)
 //! comes in a `Config` built from estimator.py's module constants, so they live in one place.
 
+// Index loops mirror the Python's algebra; `!(a <= b)` keeps Python's comparisons where a NaN must go on.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 use std::cmp::Ordering;
 use std::collections::VecDeque;
 
