@@ -133,6 +133,41 @@ def test_one_decision_per_wake_up_when_deferred():
     assert core.decide(now) == []                            # nothing new: no second decision
 
 
+def test_a_tick_waits_for_a_commanders_nominal_that_answers_the_telemetry_but_not_past_half_a_tick():
+    """A commander that answers each tick's telemetry (as fly does, 0.4 ms later): the tick's one command carries
+    that fresh nominal, sent as it arrives (before: the previous one, a tick old, and the fresh one waited for the
+    next tick).  A commander that stops: the tick is answered by half a tick with what there is.  A commander
+    slower than the telemetry: no wait at all."""
+    core = _engaged_core(defer=False)
+    now, ms = 0.0, 1000
+    for k in range(20):                                      # a reactive commander at the telemetry's 250 Hz
+        now += 0.004
+        ms += 4
+        assert safe_cmds(tick(core, ms, 0.0, now)) == [] or k < 10   # once its pace is known: the tick waits
+        assert core.wake_by() is None or core.wake_by() <= now + 0.002 + 1e-12
+        cmds = safe_cmds(nominal(core, ms, now + 0.0004, q=0.01 * k))
+        if k >= 10:
+            assert len(cmds) == 1 and abs(cmds[0].body_pitch_rate - 0.01 * k) < 0.05   # the fresh nominal
+    now += 0.004
+    ms += 4
+    assert safe_cmds(tick(core, ms, 0.0, now)) == []         # waiting for a nominal that will not come ...
+    due = core.wake_by()
+    assert due is not None and now < due <= now + 0.002 + 1e-12
+    assert safe_cmds(core.tick(due - 1e-4)) == []
+    late = safe_cmds(core.tick(due))                          # ... answered by its deadline with the held one
+    assert len(late) == 1 and core.wake_by() is None
+    slow = _engaged_core(defer=False)
+    now, ms = 0.0, 1000
+    for k in range(40):                                      # 50 Hz nominals, 250 Hz telemetry
+        now += 0.004
+        ms += 4
+        out = tick(slow, ms, 0.0, now)
+        if k % 5 == 4:
+            nominal(slow, ms, now + 0.0004)
+        if k > 20:
+            assert len(safe_cmds(out)) == 1 and slow.wake_by() is None   # every tick answered at once
+
+
 def test_commands_the_vehicle_is_not_following_are_not_the_estimators_input():
     """Beside PX4 SITL the companion streams safe setpoints before OFFBOARD (PX4 needs the stream), and PX4
     ignores them: taken as the known input they put the estimate 2–6 m above the vehicle sitting on the
@@ -296,7 +331,8 @@ def test_a_tick_after_a_long_gap_is_not_flown_on():
     at the usual period is."""
     core = _engaged_core(defer=False)
     now, ms = commanded(core, 0.0, 1000, 300, 0.004)
-    assert safe_cmds(tick(core, ms + 4, 0.0, now + 0.004)), "the loop was not commanding before the gap"
+    assert safe_cmds(tick(core, ms + 4, 0.0, now + 0.004) + nominal(core, ms + 4, now + 0.0045)), \
+        "the loop was not commanding before the gap"
     now, ms = now + 0.124, ms + 124
     out = tick(core, ms, 0.0, now) + nominal(core, ms, now + 0.0005)
     assert not safe_cmds(out) and any("telemetry gap 120 ms" in t for t in texts(out)), texts(out)

@@ -216,8 +216,8 @@ def _estimator_calls(scn, duration):
 
 
 @pytest.mark.parametrize("name", ["unified", "px4-wind-lv"])
-def test_the_estimator_kernels_agree_over_a_flight_with_gaps_and_late_samples(name):
-    """The compiled prediction and update kernels: the same calls into a python-core and a native-core estimator
+def test_the_compiled_estimator_agrees_over_a_flight_with_gaps_and_late_samples(name):
+    """The compiled estimator (estimator.rs, whole): the same calls into a python-core and a native-core estimator
     leave the same x and P (1e-9), also through a dropped stretch, a late and an out-of-order sample and an
     unknown input."""
     import numpy as np

@@ -58,35 +58,8 @@ def select(core: str | None = None):
 
 
 def kalman_native(core: str | None = None) -> bool:
-    """Whether an estimator on this core runs the compiled prediction and update kernels."""
+    """Whether an estimator on this core is the compiled one (estimator.NativeStateEstimator)."""
     return select(core) is certify
-
-
-def _fresh_P(est) -> None:
-    """kf.P as a fresh C-contiguous, aligned, writeable float64 array (what the kernels work on in place)."""
-    import numpy as np
-    est.kf.P = np.array(est.kf.P, dtype=float, order="C")
-
-
-def _in_place(kernel, est, *args):
-    """A kernel on the estimator's own x and P; if P was rebound to an array the kernels cannot work on in place
-    (non-contiguous, read-only, another dtype), once more on a fresh copy of it."""
-    try:
-        return kernel(est._xv, est.kf.P, *args)
-    except TypeError:
-        _fresh_P(est)
-        return kernel(est._xv, est.kf.P, *args)
-
-
-def predict_step(est, h: float) -> None:
-    """StateEstimator._predict_step compiled (the per-h constants stay cached in Python)."""
-    _in_place(_native.predict_step, est, h, est.F_cmd, est.rates_cmd, est.input_known, est._step_constants(h),
-              (est.m, est.g, est.kw))
-
-
-def update(est, z, rows, block, r, R):
-    """StateEstimator._update compiled (``block`` is rows × rows, as the estimator's selection builds it)."""
-    return _in_place(_native.update, est, z, rows, r, R)
 
 
 def name_of(fn) -> str:

@@ -12,7 +12,9 @@ from mavlink_msgs.profile import Profile
 Vec3 = tuple[float, float, float]
 
 
-@dataclass(frozen=True, slots=True)
+# Made for every estimate (state(), state_at()): not frozen, as a frozen dataclass's constructor costs 4x (0.8 µs of
+# the compiled estimator's 8 µs tick, measured).  Nothing mutates one.
+@dataclass(slots=True)
 class VehicleState:
     """x = [r, R, ṙ, Ω] (paper §II-B): NED position and velocity, body-to-world R, FRD body rates."""
 

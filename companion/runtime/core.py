@@ -102,6 +102,13 @@ RATE_ASK_PERIOD = 1.0        # s between re-requests while the rate is low
 # 0.3 m/s toward the limit: +0.57 m past it), so it is sent a zero-velocity GUIDED target instead: its position
 # controller brakes to a stop.  At most once per STOP_PERIOD of vehicle time.
 STOP_PERIOD = 0.05
+# A commander streaming at the telemetry rate or faster (median of NOMINAL_GAPS wall intervals <= FAST_COMMANDER
+# ticks) whose next nominal is due within half a tick: the tick's one decision waits for it, until a quarter of its
+# interval past when it was due and never past half the tick.  Deciding at the tick itself answered the previous
+# nominal, up to a whole interval old, and left the fresh one to the next tick (a commander answering each tick's
+# telemetry, as fly does: 4 ms at 250 Hz); the state is predicted to when the command acts either way.
+FAST_COMMANDER = 1.1
+NOMINAL_GAPS = 16
 REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
 # Real time: a command is certified on the estimate predicted to the vehicle time it will act at
 # (runtime/clock.py), at most MAX_LEAD past the newest telemetry (beyond that the estimate is too old
@@ -264,6 +271,8 @@ class CompanionCore:
         self._pending_tick: float | None = None   # lockstep: tick waiting for its nominal
         self._pending_deadline = 0.0
         self._nominal_stamp = -math.inf       # time_boot_ms/1000 of the newest nominal
+        self._nominal_wall: float | None = None
+        self._nominal_gaps: list[float] = []  # wall s between the newest nominals (FAST_COMMANDER)
         self._next_hb = 0.0
         self._next_nvf = 0.0
         self._intervening = False
@@ -573,7 +582,27 @@ class CompanionCore:
             # Lockstep: the pilot answers each tick; wait for that nominal before answering.
             self._pending_tick, self._pending_deadline = t, now + self.cfg.lockstep_wait
             return out
+        wait = self._nominal_wait(now)
+        if wait > 0.0:
+            self._pending_tick, self._pending_deadline = t, now + wait
+            return out
         return out + self._decide(now)
+
+    def _nominal_wait(self, now: float) -> float:
+        """Real time: how long this tick waits for the commander's next nominal (FAST_COMMANDER); 0: not at all."""
+        gaps = self._nominal_gaps
+        if self.cfg.lockstep_wait > 0 or self.hold is not None or len(gaps) < NOMINAL_GAPS // 2:
+            return 0.0
+        tick = self.filter.hold / max(self.clock.rate, 1e-3)   # the telemetry period's median, in wall s
+        gap = sorted(gaps)[len(gaps) // 2]
+        due = self._nominal_wall + gap
+        if not 0.0 < gap <= FAST_COMMANDER * tick or due - now > 0.5 * tick:
+            return 0.0                       # slower than the telemetry, or the newest is as fresh as it gets
+        return max(0.0, min(due + 0.25 * gap, now + 0.5 * tick) - now)
+
+    def wake_by(self) -> float | None:
+        """The wall time by which the shell must call :meth:`tick` again (a tick waiting for its nominal)."""
+        return self._pending_deadline if self._pending_tick is not None else None
 
     def _decide(self, now: float) -> list[Out]:
         self._pending_tick = None
@@ -836,10 +865,15 @@ class CompanionCore:
         nominal = RateCommand(F, *sp.rates)
         stamp = sp.time_boot_ms / 1000.0
         self._nominal_stamp = stamp
+        if self._nominal_wall is not None:
+            self._nominal_gaps.append(now - self._nominal_wall)
+            if len(self._nominal_gaps) > NOMINAL_GAPS:
+                del self._nominal_gaps[0]
+        self._nominal_wall = now
         self.engaged = True
         # The nominal's age is judged on the vehicle's clock: now = the newest telemetry time.
         self.filter.set_nominal(nominal, self._last_tick_t if self._last_tick_t is not None else 0.0)
-        if self._pending_tick is not None and stamp < self._pending_tick:
+        if self.cfg.lockstep_wait > 0 and self._pending_tick is not None and stamp < self._pending_tick:
             return []                          # lockstep: an older tick's nominal; keep waiting
         if self.filter.state is None:
             return []

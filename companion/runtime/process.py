@@ -155,6 +155,9 @@ class CompanionProcess:
 
     def step(self, timeout: float = 0.01) -> None:
         links = [self.vehicle, *self.ground]
+        due = self.core.wake_by()
+        if due is not None:                    # a tick waiting for its nominal must not outwait its deadline
+            timeout = min(timeout, max(0.0, due - time.monotonic()))
         ready = wait_any(links, timeout)       # only those are read: an empty recv costs a raised exception each
         now = time.monotonic()
         tlog = self.tlog

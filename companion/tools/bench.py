@@ -360,6 +360,24 @@ def _udp(port: int = 0) -> socket.socket:
     return s
 
 
+def _pin(relay_pid: int) -> set | None:
+    """The relay under test on one CPU, this load generator on another (Linux, >= 2 CPUs): unpinned, whether the
+    two shared a CPU moved the same relay's p50 by 2-3x from run to run (measured: 190-560 µs).  Returns this
+    process's former affinity, to restore; None where there is nothing to pin."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return None
+    mine = set(cpus)
+    os.sched_setaffinity(0, {cpus[0]})
+    try:
+        os.sched_setaffinity(relay_pid, {cpus[1]})
+    except OSError:
+        pass                               # it has already exited: the run says so
+    return mine
+
+
 def _position_stamp(data: bytes) -> int | None:
     """time_boot_ms of the LOCAL_POSITION_NED (id 32) in a forwarded datagram, by its header alone (MAVLink 2;
     the stamp is the payload's first field): the measuring side must not spend a parse on every datagram."""
@@ -380,6 +398,7 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
     vport, cport = vsock.getsockname()[1], gsock.getsockname()[1]
     proc = subprocess.Popen(_relay_cmd(kind, vport, cport), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             stdin=subprocess.DEVNULL)
+    mine = _pin(proc.pid)
     vpeer = gpeer = None
     vparser = mavlink.MAVLink(None)
     vparser.robust_parsing = True
@@ -492,6 +511,8 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
             proc.wait()
         vsock.close()
         gsock.close()
+        if mine is not None:
+            os.sched_setaffinity(0, mine)
     n = len(sent_t)
     if tlm_lat:
         s = sorted(tlm_lat)

@@ -35,6 +35,8 @@ pub struct Input {
 
 /// What a sub-step of length h needs that depends on h (and the noise model) alone:
 /// `_step_constants(h)` = (Q, (aⁿ, c) per axis).
+/// (The estimator makes its own, sparse, per sub-step; these dense ones are the tests' oracle.)
+#[cfg(test)]
 #[derive(Clone, Debug, PartialEq)]
 pub struct StepConstants {
     pub q: Mat18,
@@ -42,7 +44,8 @@ pub struct StepConstants {
     pub c: [f64; 3],
 }
 
-/// The estimator's `RATE_LOOP_HZ` (companion/law/bridge.py).
+/// The estimator's `RATE_LOOP_HZ` (companion/law/bridge.py; the estimator is given it, the tests use this).
+#[cfg(test)]
 pub const RATE_LOOP_HZ: f64 = 1000.0;
 
 /// `mavlink_msgs.attitude.wrap_pi`: `(a + π) % 2π − π` with Python's float modulo (result has the
@@ -105,6 +108,7 @@ fn base_jacobian(kw: &[f64; 3]) -> Mat18 {
 /// Q = Qc h + (A0 Qc + Qc A0ᵀ) h²/2 + A0 Qc A0ᵀ h³/3 and, per axis of the discrete rate loop,
 /// aⁿ and (1 + a)/2·(1 − aⁿ)/(n (1 − a)) with a = 1 − Kω/RATE_LOOP_HZ, n = h·RATE_LOOP_HZ.
 /// (The Python keeps these in a cache keyed by (h, input_known, gusty); so can the caller.)
+#[cfg(test)]
 pub fn step_constants(h: f64, kw: &[f64; 3], qc_diag: &Vec18) -> StepConstants {
     let a0 = hover_jacobian(kw);
     // AQ = A0 Qc (Qc diagonal: column j scaled by qc_j, as the dense product gives it exactly)

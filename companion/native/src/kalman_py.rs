@@ -1,20 +1,21 @@
-//! PyO3 glue for the Kalman kernels in `kalman.rs` (registered into `companion._native` by lib.rs).
+//! PyO3 glue for the measurement-update kernel in `kalman.rs` on numpy arrays (registered into `companion._native`
+//! by lib.rs).  The estimator itself runs whole in Rust (estimator.rs); this one kernel stays callable on given
+//! arrays so tests can hold it against filterpy's update (tests/test_estimator.py, through
+//! NativeStateEstimator._update).
 //!
-//! The arrays are the estimator's own, worked on in place (no copies): `x` the (18,) view
-//! `StateEstimator._xv`, `P` the (18, 18) `kf.P` — both float64, C-contiguous, aligned, writeable,
-//! not overlapping (rust-numpy's borrow tracking refuses overlapping or already-borrowed arrays).
+//! The arrays are worked on in place (no copies): `x` (18,) and `P` (18, 18), both float64, C-contiguous, aligned,
+//! writeable, not overlapping (rust-numpy's borrow tracking refuses overlapping or already-borrowed arrays).
 
 
 use numpy::{
-    PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1,
+    PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1,
     PyReadwriteArray2, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyTuple;
 
 use crate::kalman;
-use crate::kalman::{Input, Mat18, Model, Vec18, N};
+use crate::kalman::{Mat18, Vec18, N};
 
 fn check_layout<'py, T, D>(a: &Bound<'py, numpy::PyArray<T, D>>, what: &str) -> PyResult<()>
 where
@@ -47,47 +48,6 @@ fn mat18_mut<'a>(p: &'a mut PyReadwriteArray2<'_, f64>, what: &str) -> PyResult<
     Ok(unsafe { &mut *(s.as_mut_ptr() as *mut Mat18) })
 }
 
-fn mat18<'a>(p: &'a PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<&'a Mat18> {
-    if p.shape() != [N, N] {
-        return Err(PyValueError::new_err(format!("{what} must be 18x18")));
-    }
-    check_layout(p, what)?;
-    let s = p.as_slice().map_err(|_| PyTypeError::new_err(format!("{what} must be contiguous")))?;
-    // SAFETY: as in mat18_mut, shared.
-    Ok(unsafe { &*(s.as_ptr() as *const Mat18) })
-}
-
-type Consts<'py> = (PyReadonlyArray2<'py, f64>, (f64, f64), (f64, f64), (f64, f64));
-
-/// predict_step(x, P, h, F_cmd, rates_cmd, known, consts, model) -> None
-///
-/// One prediction sub-step of length h, in place on x (18,) and P (18, 18).
-/// consts: ``StateEstimator._step_constants(h)`` as it is, (Q, (aⁿ₀, c₀), (aⁿ₁, c₁), (aⁿ₂, c₂));
-/// model: (m, g, (Kω₀, Kω₁, Kω₂)); F_cmd, rates_cmd, known: the estimator's ``F_cmd``, ``rates_cmd``,
-/// ``input_known``.
-#[pyfunction]
-#[pyo3(signature = (x, P, h, F_cmd, rates_cmd, known, consts, model))]
-#[allow(non_snake_case, clippy::too_many_arguments)]
-fn predict_step(
-    mut x: PyReadwriteArray1<'_, f64>,
-    mut P: PyReadwriteArray2<'_, f64>,
-    h: f64,
-    F_cmd: f64,
-    rates_cmd: (f64, f64, f64),
-    known: bool,
-    consts: Consts<'_>,
-    model: (f64, f64, (f64, f64, f64)),
-) -> PyResult<()> {
-    let (q, (an0, c0), (an1, c1), (an2, c2)) = consts;
-    let q = mat18(&q, "Q")?;
-    let xs = vec18(&mut x)?;
-    let ps = mat18_mut(&mut P, "P")?;
-    let (m, g, (k0, k1, k2)) = model;
-    let model = Model { m, g, kw: [k0, k1, k2] };
-    let input = Input { f_cmd: F_cmd, rates_cmd: [rates_cmd.0, rates_cmd.1, rates_cmd.2], known };
-    kalman::predict_step(xs, ps, h, &model, &input, q, &[an0, an1, an2], &[c0, c1, c2]);
-    Ok(())
-}
 
 /// update(x, P, z, rows, r, R) -> float | None
 ///
@@ -136,44 +96,8 @@ fn update(
     }
 }
 
-/// step_constants(h, kw, qc_diag) -> (Q, (aⁿ₀, c₀), (aⁿ₁, c₁), (aⁿ₂, c₂))
-///
-/// The Rust twin of ``StateEstimator._step_constants`` for a diagonal Qc (uncached; for checks and
-/// for a caller that keeps its own cache).
-#[pyfunction]
-fn step_constants<'py>(
-    py: Python<'py>,
-    h: f64,
-    kw: (f64, f64, f64),
-    qc_diag: PyReadonlyArray1<'py, f64>,
-) -> PyResult<Bound<'py, PyTuple>> {
-    let qd = qc_diag.as_slice().map_err(|_| PyTypeError::new_err("qc_diag must be contiguous"))?;
-    let qd = <&Vec18>::try_from(qd).map_err(|_| PyValueError::new_err("qc_diag must have 18 elements"))?;
-    let c = kalman::step_constants(h, &[kw.0, kw.1, kw.2], qd);
-    let rows: Vec<Vec<f64>> = c.q.iter().map(|r| r.to_vec()).collect();
-    let q = PyArray2::from_vec2(py, &rows).map_err(|e| PyValueError::new_err(e.to_string()))?;
-    PyTuple::new(
-        py,
-        [
-            q.into_any(),
-            (c.an[0], c.c[0]).into_pyobject(py)?.into_any(),
-            (c.an[1], c.c[1]).into_pyobject(py)?.into_any(),
-            (c.an[2], c.c[2]).into_pyobject(py)?.into_any(),
-        ],
-    )
-}
-
-/// wrap_pi(angle) -> float: mavlink_msgs.attitude.wrap_pi.
-#[pyfunction]
-fn wrap_pi(angle: f64) -> f64 {
-    kalman::wrap_pi(angle)
-}
-
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(predict_step, m)?)?;
     m.add_function(wrap_pyfunction!(update, m)?)?;
-    m.add_function(wrap_pyfunction!(step_constants, m)?)?;
-    m.add_function(wrap_pyfunction!(wrap_pi, m)?)?;
     Ok(())
 }
 
