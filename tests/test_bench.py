@@ -21,8 +21,8 @@ def test_bench_runs_briefly_and_writes_well_formed_json(tmp_path):
     from companion.law import native
     cores = ("python", "native") if native.available() else ("python",)
     assert "both cores side by side" in p.stdout or not native.available()
-    for stage in ("decode", "kalman", "encode", "core_tick", "core_nominal") + tuple(
-            f"{k}_{c}" for c in cores for k in ("certify", "total", "compute")):
+    for stage in ("decode", "encode", "core_tick", "core_nominal") + tuple(
+            f"{k}_{c}" for c in cores for k in ("kalman", "certify", "total", "compute")):
         s = data["stages"][stage]
         assert s["n"] > 0 and 0 < s["median_us"] <= s["p99_us"] <= s["max_us"]
     relays = {(r["relay"], r["rate_hz"]) for r in data["latency"]}
@@ -30,6 +30,8 @@ def test_bench_runs_briefly_and_writes_well_formed_json(tmp_path):
     for r in data["latency"] + data["sweep"]["runs"]:
         assert r["sent"] > 0 and r["answered"] + r["superseded"] + r["lost"] == r["sent"]
         assert r["answered"] == 0 or math.isfinite(r["p50_us"])
+    for r in data["latency"]:                 # the vehicle's telemetry reached the commander through every relay
+        assert r["passthrough"]["n"] > 0 and 0 < r["passthrough"]["p50_us"] <= r["passthrough"]["p99_us"]
     assert all(v > 0 for v in data["physics_rtf"].values())
     for name in ("thrust_qp", "torque_qp"):
         ex = data["osqp"][name]["exact"]

@@ -203,54 +203,57 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
     profile, scn = fl.profile, fl.scenario
     core0 = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
     model = core0.model
-    keys = ("decode", "kalman", "encode", "certify_python") + (("certify_native",) if native.available() else ())
+    cores = ("python", "native") if native.available() else ("python",)
+    keys = ("decode", "encode") + tuple(f"{k}_{c}" for c in cores for k in ("kalman", "certify"))
     ns: dict[str, list[int]] = {k: [] for k in keys}
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     enc = new_encoder(1, 191)
-    est = StateEstimator(profile, noise_scale=scn.noise)
     qps = []
     n = len(fl.ticks)
-    # decode, Kalman, certify (each core, the function a process runs), encode
-    for i, tk in enumerate(fl.ticks):
-        t0 = pc()
-        msgs = []
-        for raw in tk.tlm:        # as the links decode: the compiled codec for hot datagrams (when built)
-            msgs += _decode(parser, raw)
-        nom = _decode(parser, tk.nominal)
-        t1 = pc()
-        ns["decode"].append(t1 - t0)
-        att, lpos = msgs[0], msgs[2]
-        t0 = pc()
-        est.update_position(lpos.time_boot_ms / 1000.0, (lpos.x, lpos.y, lpos.z), (lpos.vx, lpos.vy, lpos.vz))
-        est.update_attitude(att.time_boot_ms / 1000.0, (att.roll, att.pitch, att.yaw),
-                            (att.rollspeed, att.pitchspeed, att.yawspeed))
-        est.state()
-        est.std()
-        t1 = pc()
-        ns["kalman"].append(t1 - t0)
-        if tk.sent is not None:
-            est.command_sent(*tk.sent)
-        if i % max(1, n // 500) == 0:
-            qps.append(_qp_instances(tk, core0.barriers, profile, model))
-        for key, fn in (("certify_python", certify_python), ("certify_native", native.certify)):
-            if key in ns:
+    certify_of = {"python": certify_python, "native": native.certify}
+    decoded = []
+    # One pass per core over the same ticks (its estimator and its certify, the functions a process runs), not
+    # interleaved tick by tick: each core with its own caches warm, as in a process that runs only it.
+    for j, c in enumerate(cores):
+        est = StateEstimator(profile, noise_scale=scn.noise, core=c)
+        cert = certify_of[c]
+        kal, cer = ns[f"kalman_{c}"], ns[f"certify_{c}"]
+        for i, tk in enumerate(fl.ticks):
+            if j == 0:                # decode: as the links decode (the compiled codec for hot datagrams, when built)
                 t0 = pc()
-                safe, _ = fn(tk.state, tk.nominal_cmd, core0.barriers, profile, model, margins=tk.margins, hold=HOLD)
-                t1 = pc()
-                ns[key].append(t1 - t0)
-        t0 = pc()
-        thrust = profile.thrust_curve.to_normalized(safe.F, profile.actuator.thrust_max)
-        AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=nom[0].time_boot_ms,
-                                    target_system=1, target_component=1).to_msg().pack(enc)
-        t1 = pc()
-        ns["encode"].append(t1 - t0)
-        if progress and i % 1000 == 0:
-            progress(0.5 * i / n)
-    for c in ("python", "native"):
-        if f"certify_{c}" in ns:
-            ns[f"total_{c}"] = [sum(ns[k][i] for k in ("decode", "kalman", f"certify_{c}", "encode")) for i in range(n)]
-            ns[f"compute_{c}"] = [ns["kalman"][i] + ns[f"certify_{c}"][i] for i in range(n)]
+                msgs = []
+                for raw in tk.tlm:
+                    msgs += _decode(parser, raw)
+                nom = _decode(parser, tk.nominal)
+                ns["decode"].append(pc() - t0)
+                decoded.append((msgs[0], msgs[2], nom[0].time_boot_ms))
+            att, lpos, nom_ms = decoded[i]
+            t0 = pc()
+            est.update_position(lpos.time_boot_ms / 1000.0, (lpos.x, lpos.y, lpos.z), (lpos.vx, lpos.vy, lpos.vz))
+            est.update_attitude(att.time_boot_ms / 1000.0, (att.roll, att.pitch, att.yaw),
+                                (att.rollspeed, att.pitchspeed, att.yawspeed))
+            est.state()
+            est.std()
+            kal.append(pc() - t0)
+            if tk.sent is not None:
+                est.command_sent(*tk.sent)
+            if j == 0 and i % max(1, n // 500) == 0:
+                qps.append(_qp_instances(tk, core0.barriers, profile, model))
+            t0 = pc()
+            safe, _ = cert(tk.state, tk.nominal_cmd, core0.barriers, profile, model, margins=tk.margins, hold=HOLD)
+            cer.append(pc() - t0)
+            if j == 0:
+                t0 = pc()
+                thrust = profile.thrust_curve.to_normalized(safe.F, profile.actuator.thrust_max)
+                AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust, time_boot_ms=nom_ms,
+                                            target_system=1, target_component=1).to_msg().pack(enc)
+                ns["encode"].append(pc() - t0)
+            if progress and i % 1000 == 0:
+                progress(0.5 * (j + i / n) / len(cores))
+    for c in cores:
+        ns[f"total_{c}"] = [sum(ns[k][i] for k in ("decode", f"kalman_{c}", f"certify_{c}", "encode")) for i in range(n)]
+        ns[f"compute_{c}"] = [ns[f"kalman_{c}"][i] + ns[f"certify_{c}"][i] for i in range(n)]
     # The whole core, fed the same (pre-decoded) messages: telemetry tick -> safe; nominal -> safe.
     core = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
     _feed_heartbeat(core, parser, fl.heartbeat)
@@ -262,16 +265,18 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
         while ev and ev[0].t <= tl[0].time_boot_ms / 1000.0:
             for name, val in ev.pop(0).set.items():
                 core.set_param(name, val)
+        # On the wall clock the flight had (4 ms ticks, the pilot's answer 0.3 ms after each): the tick's telemetry,
+        # then its nominal, which a tick waits for from a commander at the telemetry rate (core.FAST_COMMANDER).
+        wall = 100.0 + 0.004 * i
         t0 = pc()
         out = []
         for m, raw in zip(tl, tk.tlm):
-            out += core.from_vehicle(m, raw, 0.0)
+            out += core.from_vehicle(m, raw, wall)
         t1 = pc()
-        out2 = core.from_ground(nomm, tk.nominal, 0.0)
+        out2 = core.from_ground(nomm, tk.nominal, wall + 0.0003)
         t2 = pc()
         core.new_records.clear()
-        if any(o.to == VEHICLE for o in out):
-            ns["core_tick"].append(t1 - t0)
+        ns["core_tick"].append(t1 - t0)
         if any(o.to == VEHICLE for o in out2):
             ns["core_nominal"].append(t2 - t1)
         if progress and i % 1000 == 0:
@@ -280,7 +285,8 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
 
 
 STAGE_ROWS = (("decode", "decode (as the links do: one tick's 3 telemetry datagrams + the nominal)"),
-              ("kalman", "Kalman update (update_position + update_attitude + state + std)"),
+              ("kalman_python", "Kalman, python core (update_position + update_attitude + state + std)"),
+              ("kalman_native", "Kalman, native core (the same, compiled)"),
               ("certify_python", "certify(), python core (barrier rows + both QPs + policy + record)"),
               ("certify_native", "certify(), native core (the same, compiled)"),
               ("encode", "encode (the safe SET_ATTITUDE_TARGET)"),
@@ -288,8 +294,8 @@ STAGE_ROWS = (("decode", "decode (as the links do: one tick's 3 telemetry datagr
               ("total_native", "total of the stages, native core"),
               ("compute_python", "compute: Kalman + certify, python core"),
               ("compute_native", "compute: Kalman + certify, native core (goal <= 30 us)"),
-              ("core_tick", "CompanionCore: a tick's telemetry -> safe command"),
-              ("core_nominal", "CompanionCore: a nominal -> safe command"))
+              ("core_tick", "CompanionCore: a tick's telemetry, fused (the decision waits for it:)"),
+              ("core_nominal", "CompanionCore: ... the nominal -> safe command"))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -442,19 +448,21 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
                 drain_until = now + 0.5
             if drain_until is not None and (now >= drain_until or not pending):
                 break
+            # The vehicle streams until the end, the drain too: the last nominals have ticks to be answered at (a
+            # vehicle that fell silent with the commands left them "lost": 3 of 3,000 at 1 kHz).
+            if now >= next_hb:                      # the vehicle's HEARTBEAT at 1 Hz, as the plant sends it
+                vsock.sendto(fl.heartbeat, vpeer)
+                next_hb += 1.0
+            while now >= next_tlm and ti < len(ticks):
+                # A tick's telemetry in one datagram, as the plant, PX4 and ArduPilot send it (link.send_frames)
+                cur_ms = int(round(ticks[ti].state.t * 1000))
+                ts = pc()
+                vsock.sendto(b"".join(ticks[ti].tlm), vpeer)
+                if ts >= t_measure and drain_until is None:
+                    tlm_sent[cur_ms] = ts
+                ti += 1
+                next_tlm += tick_dt
             if drain_until is None:
-                if now >= next_hb:                  # the vehicle's HEARTBEAT at 1 Hz, as the plant sends it
-                    vsock.sendto(fl.heartbeat, vpeer)
-                    next_hb += 1.0
-                while now >= next_tlm and ti < len(ticks):
-                    # A tick's telemetry in one datagram, as the plant, PX4 and ArduPilot send it (link.send_frames)
-                    cur_ms = int(round(ticks[ti].state.t * 1000))
-                    ts = pc()
-                    vsock.sendto(b"".join(ticks[ti].tlm), vpeer)
-                    if ts >= t_measure:
-                        tlm_sent[cur_ms] = ts
-                    ti += 1
-                    next_tlm += tick_dt
                 while now >= next_cmd:
                     nom = ticks[max(ti - 1, 0)].nominal_cmd
                     thrust = fl.profile.thrust_curve.to_normalized(nom.F, fl.profile.actuator.thrust_max)
@@ -470,7 +478,7 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
                     now = pc()
                 timeout = max(0.0, min(next_tlm, next_cmd, next_hb) - pc())
             else:
-                timeout = 0.01
+                timeout = max(0.0, min(next_tlm, next_hb) - pc())
             r, _, _ = select.select([vsock, gsock], [], [], timeout)
             # Both sockets drained and stamped before anything is parsed: neither direction's figure carries
             # the measuring side's work on the other.
@@ -737,7 +745,7 @@ def run(args) -> dict:
             _log("")
             out["stages"] = stages
             out["stages_cpu_time"] = cpu
-            print(f"\n1. one control step, {stages['kalman']['n']} ticks of a noisy {SCENARIO} flight (µs; wall clock, "
+            print(f"\n1. one control step, {stages['decode']['n']} ticks of a noisy {SCENARIO} flight (µs; wall clock, "
                   f"and this thread's CPU time, which preemption on a loaded machine does not inflate)")
             print(f"   {'stage':70s} {'median':>8s} {'p99':>8s} {'CPU med':>8s} {'CPU p99':>8s}")
             for key, label in STAGE_ROWS:
