@@ -305,7 +305,6 @@ class StateEstimator:
         return super().__new__(cls)
 
     def __init__(self, profile: Profile, noise_scale: float = 1.0, act_sigma: float = 0.0, core: str | None = None):
-        self.profile = profile
         # 1-σ of when a command really starts to act (s; 0 in lockstep, where it acts at the tick).  In real
         # time the autopilot picks a setpoint up at its next rate-loop cycle after it arrives, so the time is
         # known to a cycle at best.  Each switch then leaves a rate error Kω·ΔΩ·δt that the model cannot
@@ -313,12 +312,7 @@ class StateEstimator:
         # estimate 3 mrad/s and the velocity 18 mm/s wrong (RMS; 1.5 mm/s with the plant's own act times:
         # a replay of one real-time flight's tlog).  So each switch adds that error's covariance to P.
         self.act_sigma = float(act_sigma)
-        self.m = profile.frame.mass
-        self.g = profile.frame.gravity
-        self.kw = tuple(float(k) for k in profile.rate_gain)
-        self._r = _measurement_variances(profile, noise_scale)
-        self._rows = _ROWS
-        self._sel = _selections(self._r)
+        self._take_profile(profile, noise_scale)
         self._Qc = np.diag([KINEMATIC_NOISE ** 2] * 6 + [ACCEL_NOISE ** 2] * 3 + [ANG_ACCEL_NOISE ** 2] * 3
                            + [DIST_ACCEL_NOISE ** 2] * 3 + [DIST_ANG_NOISE ** 2] * 3)
         self._Qc_gust = self._Qc.copy()
@@ -358,6 +352,16 @@ class StateEstimator:
         self._switches: list[tuple[int, float, tuple]] = []
         self._switch_seq = 0
         self._reset_prior()
+
+    def _take_profile(self, profile: Profile, noise_scale: float) -> None:
+        """What both variants read from the profile: the model's constants and the measurements' noise."""
+        self.profile = profile
+        self.m = profile.frame.mass
+        self.g = profile.frame.gravity
+        self.kw = tuple(float(k) for k in profile.rate_gain)
+        self._r = _measurement_variances(profile, noise_scale)
+        self._rows = _ROWS
+        self._sel = _selections(self._r)
 
     # -- inputs ---------------------------------------------------------------------------
     def command_sent(self, F: float, rates: tuple[float, float, float], t_act: float | None = None) -> None:
@@ -797,13 +801,7 @@ class NativeStateEstimator(StateEstimator):
         from . import native
         if not native.available():
             raise RuntimeError(native.WHY_NOT)
-        self.profile = profile
-        self.m = profile.frame.mass
-        self.g = profile.frame.gravity
-        self.kw = tuple(float(k) for k in profile.rate_gain)
-        self._r = _measurement_variances(profile, noise_scale)
-        self._rows = _ROWS
-        self._sel = _selections(self._r)
+        self._take_profile(profile, noise_scale)
         self._nat = native._native.NativeEstimator(
             mass=self.m, gravity=self.g, rate_gain=self.kw,
             r_pos=tuple(self._r["pos"].tolist()), r_att=tuple(self._r["att"].tolist()),
