@@ -30,6 +30,8 @@ def test_bench_runs_briefly_and_writes_well_formed_json(tmp_path):
     for r in data["latency"] + data["sweep"]["runs"]:
         assert r["sent"] > 0 and r["answered"] + r["superseded"] + r["lost"] == r["sent"]
         assert r["answered"] == 0 or math.isfinite(r["p50_us"])
+    h = data["latency_out_of_phase"]          # a commander half a tick after the telemetry: answered, nothing lost
+    assert h["phase"] == 0.5 and h["answered"] > 0 and h["answered"] + h["superseded"] + h["lost"] == h["sent"]
     for r in data["latency"]:                 # the vehicle's telemetry reached the commander through every relay
         assert r["passthrough"]["n"] > 0 and 0 < r["passthrough"]["p50_us"] <= r["passthrough"]["p99_us"]
     assert all(v > 0 for v in data["physics_rtf"].values())

@@ -398,8 +398,9 @@ def _position_stamp(data: bytes) -> int | None:
     return None
 
 
-def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: float = 0.6) -> dict:
-    """Commands at ``rate_hz`` through relay ``kind`` to a fake vehicle replaying the flight's telemetry."""
+def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: float = 0.6, phase: float = 0.0) -> dict:
+    """Commands at ``rate_hz`` through relay ``kind`` to a fake vehicle replaying the flight's telemetry; ``phase``:
+    the commands' offset after each telemetry tick, in ticks (0: sent with it, as a commander answering it)."""
     vsock, gsock = _udp(), _udp()
     vport, cport = vsock.getsockname()[1], gsock.getsockname()[1]
     proc = subprocess.Popen(_relay_cmd(kind, vport, cport), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -431,7 +432,8 @@ def latency_run(kind: str, rate_hz: float, seconds: float, fl: Flight, warmup: f
         tick_dt, cmd_dt = 1.0 / 250.0, 1.0 / rate_hz
         t_start = pc()
         t_measure, t_stop = t_start + warmup, t_start + warmup + seconds
-        next_tlm = next_cmd = next_hb = t_start
+        next_tlm = next_hb = t_start
+        next_cmd = t_start + phase * tick_dt
         ti, k = 0, 0
         sent_t: dict[int, float] = {}      # seq -> send time (measured commands only)
         tlm_sent: dict[int, float] = {}    # time_boot_ms -> send time of that tick's telemetry (pass-through)
@@ -784,6 +786,15 @@ def run(args) -> dict:
                 out.setdefault("latency_ratio_companion_vs_pymavlink", {})[f"{rate:g}"] = ratio
                 print(f"   filtered commands, companion / bare pymavlink relay at {rate:g} Hz: p50 x{ratio['p50_us']:.2f}, "
                       f"p99 x{ratio['p99_us']:.2f}, max x{ratio['max_us']:.2f} (goal: p50 <= 1.0)")
+            if rate == 250.0:
+                # A commander out of phase with the telemetry, half a tick after each: its nominal comes after the
+                # tick's answer and waits for the next tick (one safe command per tick, issue 11's measured rule).
+                _log("  latency: companion at 250 Hz, half a tick out of phase ...")
+                h = latency_run("companion", rate, args.seconds, fl, phase=0.5)
+                h["phase"] = 0.5
+                out["latency_out_of_phase"] = h
+                print(f"   a commander half a tick out of phase: companion p50 {h.get('p50_us', math.nan):.0f} µs, p99 "
+                      f"{h.get('p99_us', math.nan):.0f} (waits for the next tick by design), lost {h['lost']}")
             if "p50_us" in c["passthrough"] and "p50_us" in w["passthrough"]:
                 ratio = {q: c["passthrough"][q] / w["passthrough"][q] for q in ("p50_us", "p99_us")}
                 out.setdefault("passthrough_ratio_companion_vs_raw", {})[f"{rate:g}"] = ratio
