@@ -168,6 +168,33 @@ def test_a_tick_waits_for_a_commanders_nominal_that_answers_the_telemetry_but_no
             assert len(safe_cmds(out)) == 1 and slow.wake_by() is None   # every tick answered at once
 
 
+def test_telemetry_the_model_cannot_explain_is_said_and_its_end_too():
+    """The vehicle moves as the commands it follows cannot make it (here its velocity jumps 1.5 m/s, 30 σ of its
+    telemetry, while it holds level at hover): the estimator's innovation leaves what it expects and the companion
+    says so once (the gust model widens the margins); back in agreement for INNOVATION_QUIET s, it says that too."""
+    from companion.runtime.core import INNOVATION_SAY
+    core = _engaged_core(defer=False)
+    now, ms = commanded(core, 0.0, 1000, 500, 0.004)        # 2 s flown on our commands: the model fits
+    assert core.estimator.input_known and core.estimator.innovation < INNOVATION_SAY
+    said = []
+    for k in range(50):                                      # 0.2 s of a velocity the model cannot explain
+        now += 0.004
+        ms += 4
+        said += texts(feed(core, mavlink.MAVLink_local_position_ned_message(ms, 0.0, 0.0, -3.0, 1.5, 0.0, 0.0), now)
+                      + feed(core, mavlink.MAVLink_attitude_message(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), now))
+        nominal(core, ms, now + 0.0004)
+    high = [t for t in said if "estimator innovation" in t]
+    assert len(high) == 1 and "its expected" in high[0], said
+    assert core.counters.innovation_episodes == 1 and core.estimator.gusty
+    back = []
+    for k in range(1500):                                    # then 6 s at rest again
+        now += 0.004
+        ms += 4
+        back += texts(tick(core, ms, 0.0, now) + nominal(core, ms, now + 0.0004))
+    assert any("estimator innovation back to" in t for t in back), back
+    assert core.counters.innovation_episodes == 1
+
+
 def test_commands_the_vehicle_is_not_following_are_not_the_estimators_input():
     """Beside PX4 SITL the companion streams safe setpoints before OFFBOARD (PX4 needs the stream), and PX4
     ignores them: taken as the known input they put the estimate 2–6 m above the vehicle sitting on the

@@ -106,7 +106,8 @@ class Pair:
         p, n = self.py, self.nat
         _close(p.kf.x, n.kf.x, f"{what}: x")
         _close(p.kf.P, n.kf.P, f"{what}: P")
-        _close((p.t, p.gusty, p.input_known, p.act_sigma), (n.t, n.gusty, n.input_known, n.act_sigma), what)
+        _close((p.t, p.gusty, p.input_known, p.act_sigma, p.innovation),
+               (n.t, n.gusty, n.input_known, n.act_sigma, n.innovation), what)
         _close(p.counters, n.counters, f"{what}: counters")
         self.gusty_seen.add(p.gusty)
 

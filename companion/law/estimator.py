@@ -427,6 +427,12 @@ class StateEstimator:
         return ((sq(max(d[0], 0.0)), sq(max(d[1], 0.0)), sq(max(d[2], 0.0))),
                 (sq(max(d[6], 0.0)), sq(max(d[7], 0.0)), sq(max(d[8], 0.0))))
 
+    @property
+    def innovation(self) -> float:
+        """The velocity innovation's normalised square, averaged over GUST_TAU (1 per component when the model
+        fits the vehicle; the gust model switches on above GUST_ENTER)."""
+        return self._nis
+
     def dist_walk(self) -> float:
         """The random walk of d the model assumes now (m/s³/√Hz): GUST_ACCEL_NOISE while gusty."""
         return GUST_ACCEL_NOISE if self.gusty else DIST_ACCEL_NOISE
@@ -834,6 +840,10 @@ class NativeStateEstimator(StateEstimator):
     @property
     def gusty(self) -> bool:
         return self._nat.gusty
+
+    @property
+    def innovation(self) -> float:
+        return self._nat.innovation
 
     @property
     def counters(self) -> EstimatorCounters:

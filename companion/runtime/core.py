@@ -41,7 +41,7 @@ from mavlink_msgs.messages import (RATES_IGNORE, AttitudeTarget, command_ack, f3
 from mavlink_msgs.profile import Profile
 
 from ..law.config import BarrierSet, KIND_CODES
-from ..law.estimator import StateEstimator
+from ..law.estimator import GUST_ENTER, StateEstimator
 from ..law.nominal import RateCommand, nominal_command
 from ..law.safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certify, estimation_margins
 from ..law.state import Model, VehicleState
@@ -108,6 +108,12 @@ STOP_PERIOD = 0.05
 # nominal, up to a whole interval old, and left the fresh one to the next tick (a commander answering each tick's
 # telemetry, as fly does: 4 ms at 250 Hz); the state is predicted to when the command acts either way.
 FAST_COMMANDER = 1.1
+# The estimator's averaged velocity innovation (its normalised square, 1 when the model fits): beyond INNOVATION_SAY
+# times that the vehicle does not move as the model says (wind, a payload, a wrong profile, a gust), and it is said.
+# The margins already widen with it (the gust model switches on at GUST_ENTER, and P with it); the episode ends after
+# INNOVATION_QUIET s below the gust model's threshold.
+INNOVATION_SAY = 4.0
+INNOVATION_QUIET = 2.0
 NOMINAL_GAPS = 16
 REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
 # Real time: a command is certified on the estimate predicted to the vehicle time it will act at
@@ -183,6 +189,7 @@ class CoreCounters:
     gap_skips: int = 0           # ticks not answered: too long after the one before (TICK_GAP_MAX)
     stop_targets: int = 0        # zero-velocity targets sent (ArduPilot: the law could not be flown)
     foreign_system: int = 0      # vehicle-link messages from a system other than the bound vehicle
+    innovation_episodes: int = 0  # stretches of INNOVATION_SAY x the estimator's expected innovation (said)
     refused: dict = field(default_factory=dict)   # policy refusals by what was refused ("MAV_CMD_DO_REPOSITION")
 
     def refuse(self, key: str) -> None:
@@ -273,6 +280,8 @@ class CompanionCore:
         self._nominal_stamp = -math.inf       # time_boot_ms/1000 of the newest nominal
         self._nominal_wall: float | None = None
         self._nominal_gaps: list[float] = []  # wall s between the newest nominals (FAST_COMMANDER)
+        self._innovation_high = False         # an INNOVATION_SAY episode is on (said)
+        self._innovation_calm_since: float | None = None
         self._next_hb = 0.0
         self._next_nvf = 0.0
         self._intervening = False
@@ -464,6 +473,7 @@ class CompanionCore:
         self._att_t = self._pos_t = self._last_tick_t = self._last_cmd_t = None
         self._pending_tick = None
         self.counters.time_resets += 1
+        self._innovation_calm_since = None
         return self._say(mavlink.MAV_SEVERITY_WARNING,
                          f"vehicle time went back {old:.1f} -> {t:.1f} s (reboot?): estimator restarted")
 
@@ -572,6 +582,7 @@ class CompanionCore:
             # own failsafe now, not our last command (measured beside ArduCopter ×5: after 0.7 s wall of 4 Hz
             # telemetry the estimate still assumed the last rates, and the flight crashed on resuming).
             self.estimator.input_unknown()
+        out += self._watch_innovation(t)
         state = self.estimator.state()
         self.filter.observe(state)
         self.filter.margins = estimation_margins(*self.estimator.std(), self.cfg.est_k, state.dist_std,
@@ -603,6 +614,26 @@ class CompanionCore:
     def wake_by(self) -> float | None:
         """The wall time by which the shell must call :meth:`tick` again (a tick waiting for its nominal)."""
         return self._pending_deadline if self._pending_tick is not None else None
+
+    def _watch_innovation(self, t: float) -> list[Out]:
+        """Say when the estimator's innovation leaves what its model expects (INNOVATION_SAY), and when it is back."""
+        nis = self.estimator.innovation
+        if nis > INNOVATION_SAY:
+            self._innovation_calm_since = None
+            if not self._innovation_high:
+                self._innovation_high = True
+                self.counters.innovation_episodes += 1
+                return self._say(mavlink.MAV_SEVERITY_WARNING,
+                                 f"estimator innovation {nis:.1f}x its expected: the vehicle does not move as the model "
+                                 f"says (wind, payload, profile?); margins widened")
+            return []
+        if self._innovation_high and nis <= GUST_ENTER:
+            if self._innovation_calm_since is None:
+                self._innovation_calm_since = t
+            elif t - self._innovation_calm_since >= INNOVATION_QUIET:
+                self._innovation_high = False
+                return self._say(mavlink.MAV_SEVERITY_NOTICE, f"estimator innovation back to {nis:.1f}x its expected")
+        return []
 
     def _decide(self, now: float) -> list[Out]:
         self._pending_tick = None

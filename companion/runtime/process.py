@@ -261,6 +261,7 @@ class CompanionProcess:
                  + (f"; handler errors {self.handler_errors}" if self.handler_errors else "")
                  + (f"; encode errors {self.encode_errors}" if self.encode_errors else "")
                  + (f"; safe commands not sent {self.safe_send_failures}" if self.safe_send_failures else "")
+                 + (f"; innovation episodes {c.innovation_episodes}" if c.innovation_episodes else "")
                  + ("; refusals: " + ", ".join(f"{k} {n}" for k, n in sorted(c.refused.items())) if c.refused else ""),
                  file=sys.stderr)
 

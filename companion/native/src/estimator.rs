@@ -384,6 +384,11 @@ impl Estimator {
         self.t
     }
 
+    /// `StateEstimator.innovation`: the averaged normalised velocity innovation squared (1 when the model fits).
+    pub fn innovation(&self) -> f64 {
+        self.nis
+    }
+
     pub fn gusty(&self) -> bool {
         self.gusty
     }

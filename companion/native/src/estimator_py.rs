@@ -242,6 +242,11 @@ impl NativeEstimator {
     }
 
     #[getter]
+    fn innovation(&self) -> f64 {
+        self.est.innovation()
+    }
+
+    #[getter]
     fn input_known(&self) -> bool {
         self.est.input_known
     }
