@@ -108,13 +108,13 @@ STOP_PERIOD = 0.05
 # nominal, up to a whole interval old, and left the fresh one to the next tick (a commander answering each tick's
 # telemetry, as fly does: 4 ms at 250 Hz); the state is predicted to when the command acts either way.
 FAST_COMMANDER = 1.1
+NOMINAL_GAPS = 16
 # The estimator's averaged velocity innovation (its normalised square, 1 when the model fits): beyond INNOVATION_SAY
 # times that the vehicle does not move as the model says (wind, a payload, a wrong profile, a gust), and it is said.
 # The margins already widen with it (the gust model switches on at GUST_ENTER, and P with it); the episode ends after
 # INNOVATION_QUIET s below the gust model's threshold.
 INNOVATION_SAY = 4.0
 INNOVATION_QUIET = 2.0
-NOMINAL_GAPS = 16
 REBOOT_BACKSTEP = 1.0        # s: telemetry this much older than the newest is a vehicle reboot / time reset
 # Real time: a command is certified on the estimate predicted to the vehicle time it will act at
 # (runtime/clock.py), at most MAX_LEAD past the newest telemetry (beyond that the estimate is too old

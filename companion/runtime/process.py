@@ -179,8 +179,8 @@ class CompanionProcess:
                 if tlog:
                     tlog.write(r.raw)
                 self.dispatch(self._guarded(self.core.from_ground, r, now, role, r.signed))
-        # The wake-up's forwards first, in one datagram: a commander answering this telemetry waits for it (and
-        # the vehicle's next command for that answer); one send then costs the decision ~60 µs, three cost 180.
+        # What else goes to the ground (frames forwarded after decoding, our own messages) before the decision,
+        # together: a commander answering this telemetry waits for it, and a send that wakes it costs ~20-60 µs.
         self.flush_ground()
         self.dispatch(self.core.decide(time.monotonic()))
         self.dispatch(self.core.tick(time.monotonic()))
