@@ -109,6 +109,17 @@ def quat_conjugate(q: Quat) -> Quat:
     return (q[0], -q[1], -q[2], -q[3])
 
 
+def attitude_error_rates(q: Quat, q_target: Quat, gain: float) -> tuple[float, float, float]:
+    """Attitude P loop: body rates that turn q toward q_target, gain·(rotation vector of the error).
+
+    q_err = q* ⊗ q_t is the error in body axes; 2·sign(w)·vec(q_err) is its rotation vector to
+    first order (the sign picks the short way round).  The plant's autopilot flies quaternion targets
+    with it, and the companion turns them into the nominal rates the same way (the profile's gain)."""
+    e = quat_multiply(quat_conjugate(q), q_target)
+    k = 2.0 * gain if e[0] >= 0.0 else -2.0 * gain
+    return (k * e[1], k * e[2], k * e[3])
+
+
 def wrap_pi(angle: float) -> float:
     """Wrap an angle to [-pi, pi)."""
     w = (angle + math.pi) % (2 * math.pi) - math.pi

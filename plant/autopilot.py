@@ -63,7 +63,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from mavlink_msgs.attitude import euler_to_quat, quat_conjugate, quat_multiply, quat_normalize
+from mavlink_msgs.attitude import attitude_error_rates, euler_to_quat, quat_normalize
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.messages import AttitudeTarget
 
@@ -143,16 +143,6 @@ DIALECTS = {
     # ArduCopter (ArduCopter/mode.h): GUIDED = 4; boot in STABILIZE = 0 (INITIAL_MODE's default).
     "ardupilot": Dialect("ardupilot", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 4, ARDUCOPTER_STABILIZE),
 }
-
-
-def attitude_error_rates(q, q_target, gain: float) -> tuple[float, float, float]:
-    """Attitude P loop: body rates that turn q toward q_target, gain·(rotation vector of the error).
-
-    q_err = q* ⊗ q_t is the error in body axes; 2·sign(w)·vec(q_err) is its rotation vector to
-    first order (the sign picks the short way round)."""
-    e = quat_multiply(quat_conjugate(q), q_target)
-    k = 2.0 * gain if e[0] >= 0.0 else -2.0 * gain
-    return (k * e[1], k * e[2], k * e[3])
 
 
 def rate_loop(rates_cmd, rates, inertia, gain) -> tuple[float, float, float]:

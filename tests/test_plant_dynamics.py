@@ -8,7 +8,7 @@ from mavlink_msgs.attitude import euler_to_quat, quat_multiply, quat_to_rotmat
 from mavlink_msgs.messages import AttitudeTarget
 from mavlink_msgs.profile import load_profile
 from plant import actuators
-from plant.autopilot import attitude_error_rates
+from mavlink_msgs.attitude import attitude_error_rates
 from plant.dynamics import (Body, State, angular_momentum_world, ground_contact, kinetic_energy_rot,
                             rk4_reference, rk4_step)
 from plant.vehicle import Vehicle
