@@ -193,7 +193,7 @@ def cmd_fly(args) -> int:
     p = pilot.Pilot(scn, profile, target_system=args.target_system, rate_hz=args.rate_hz,
                     duration=args.duration, connect_timeout=args.connect_timeout,
                     telemetry_timeout=args.telemetry_timeout, now=time.monotonic(), clock=args.clock,
-                    arm_timeout=args.arm_timeout, safe_tolerance=args.safe_tolerance)
+                    arm_timeout=args.arm_timeout, safe_tolerance=args.safe_tolerance, setpoint=args.setpoint)
     try:
         link = Link(args.connect, pilot.SYSTEM_ID, pilot.COMPONENT_ID)
     except OSError as e:
@@ -403,6 +403,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="m, m/s or rad beyond a barrier's set on telemetry before the flight counts as having left "
                    "it (exit 3), on top of 6 sigma of the scenario's telemetry noise (default 0.05; inf: barriers "
                    "not judged, the ground still is)")
+    # (pilot.SETPOINT_KINDS, written out: the CLI imports the pilot only when it flies)
+    f.add_argument("--setpoint", choices=("rates", "attitude", "velocity", "position", "body-velocity"), default="rates",
+                   help="what to send (default rates): thrust + body rates, an attitude quaternion + thrust "
+                   "(SET_ATTITUDE_TARGET), or SET_POSITION_TARGET_LOCAL_NED with the reference's position (+ velocity, "
+                   "acceleration, yaw), a velocity (NED, + yaw) or a body velocity (BODY_NED, + yaw rate), all "
+                   "from the same nominal cascade")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
     f.add_argument("--operator", metavar="CONN",
                    help="the operator's link (a GCS link of the companion): the scenario's barrier parameter events "

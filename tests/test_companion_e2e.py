@@ -379,10 +379,6 @@ def test_routing_both_ways_unchanged_bytes(procs, rigs, scenario):
 
 def bypass_setpoints():
     return {
-        "SET_POSITION_TARGET_LOCAL_NED": apm.MAVLink_set_position_target_local_ned_message(
-            0, 1, 1, 1, 0b110111111000, 5.0, 0.0, -3.0, 0, 0, 0, 0, 0, 0, 0, 0),
-        "SET_POSITION_TARGET_GLOBAL_INT": apm.MAVLink_set_position_target_global_int_message(
-            0, 1, 1, 6, 0b110111111000, 473977420, 85455940, 10.0, 0, 0, 0, 0, 0, 0, 0, 0),
         "SET_ACTUATOR_CONTROL_TARGET": apm.MAVLink_set_actuator_control_target_message(
             0, 0, 1, 1, [1.0] * 8),
         "MANUAL_CONTROL": apm.MAVLink_manual_control_message(1, 1000, 0, 1000, 0, 0),

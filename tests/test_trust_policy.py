@@ -144,7 +144,7 @@ def test_modes_follow_the_dialect():
     M.MAVLink_mission_count_message(1, 1, 3, 0),
     M.MAVLink_mission_item_int_message(1, 1, 0, 6, 16, 2, 1, 0, 0, 0, 0, 473977418, 85455939, 10.0, 0),
     M.MAVLink_mission_clear_all_message(1, 1, 0),
-    M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0b110111111000, 5, 0, -3, 0, 0, 0, 0, 0, 0, 0, 0),
+    M.MAVLink_set_actuator_control_target_message(0, 0, 1, 1, [1.0] * 8),
     M.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 30.0, 9),
     M.MAVLink_vision_position_estimate_message(0, 0.0, 0.0, -3.0, 0.0, 0.0, 0.0),
     M.MAVLink_set_gps_global_origin_message(1, 0, 0, 0),

@@ -37,6 +37,7 @@ from .bridge import hold_gains, rate_limit_constraints, rates_to_torques, torque
 from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, RATE_POLE, BarrierSet
 from .nominal import RateCommand
 from .state import Model, VehicleState
+from .setpoints import nominal_of
 
 # Below this change of input the filter counts as "not intervening" (pure round-off).
 INTERVENE_TOL = 1e-9
@@ -308,8 +309,9 @@ class SafetyFilter:
         from . import native
         self.certify = native.select(self.core)     # this function's twin, compiled, when that core runs
 
-    def set_nominal(self, cmd: RateCommand, t: float) -> None:
-        """A new nominal (the newest wins), to be answered on the next state."""
+    def set_nominal(self, cmd, t: float) -> None:
+        """A new nominal (the newest wins), to be answered on the next state: a RateCommand, or a setpoint held as
+        a reference (setpoints.py) whose rate command is made afresh from each state."""
         self._nominal, self._nominal_t = cmd, t
 
     def on_state(self, state: VehicleState) -> tuple[RateCommand, FilterRecord] | None:
@@ -331,7 +333,8 @@ class SafetyFilter:
         return self._state
 
     def _step(self) -> tuple[RateCommand, FilterRecord]:
-        safe, rec = self.certify(self._state, self._nominal, self.barriers, self.profile, self.model, self.backend,
+        nominal = nominal_of(self._nominal, self._state)
+        safe, rec = self.certify(self._state, nominal, self.barriers, self.profile, self.model, self.backend,
                                  self.margins, self.hold)
         c = self.counters
         c.steps += 1

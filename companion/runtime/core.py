@@ -38,11 +38,13 @@ from mavlink_msgs.attitude import euler_to_quat
 from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
 from mavlink_msgs.messages import (RATES_IGNORE, AttitudeTarget, command_ack, f32, heartbeat, param_id,
                                    param_value, statustext, stop_target)
+from mavlink_msgs.position_target import GlobalOrigin, PositionTarget, resolve
 from mavlink_msgs.profile import Profile
 
 from ..law.config import BarrierSet, KIND_CODES
 from ..law.estimator import GUST_ENTER, StateEstimator
 from ..law.nominal import RateCommand, nominal_command
+from ..law.setpoints import AttitudeSetpoint, ReferenceSetpoint
 from ..law.safety_filter import EST_K_DEFAULT, FilterRecord, SafetyFilter, certify, estimation_margins
 from ..law.state import Model, VehicleState
 from ..law.thrust import thrust_command, thrust_force
@@ -175,7 +177,8 @@ class CoreCounters:
     nominal: int = 0             # nominal setpoints received (replaced, never forwarded)
     safe_sent: int = 0
     refused_bypass: int = 0
-    refused_setpoint: int = 0    # invalid or unsupported SET_ATTITUDE_TARGET
+    refused_setpoint: int = 0    # invalid or unsupported SET_ATTITUDE_TARGET / SET_POSITION_TARGET_*
+    targets: int = 0             # SET_POSITION_TARGET_* taken as the nominal's reference
     wrong_target: int = 0
     holds: int = 0               # failsafe hold commands sent
     blind_holds: int = 0
@@ -264,6 +267,8 @@ class CompanionCore:
         self._last_param_list = -math.inf
         self._rate_since: float | None = None  # wall time the rate has been counted from
         self._angle_boost = True                # ArduPilot's ATC_ANGLE_BOOST, as its PARAM_VALUE said
+        self._origin: GlobalOrigin | None = None   # the vehicle's GPS_GLOBAL_ORIGIN (or HOME_POSITION): global targets
+        self._home_alt: float | None = None     # m AMSL of HOME_POSITION: GLOBAL_RELATIVE_ALT_INT targets
         self.engaged = False                  # a commander has sent nominals: we command the vehicle
         self.following = False                # the vehicle's HEARTBEAT says it follows our commands
         self._timing_ok_since: float | None = None
@@ -392,6 +397,12 @@ class CompanionCore:
             return out                       # forwarded; the filter reads only the bound autopilot
         if mtype == "EXTENDED_SYS_STATE":
             self._landed = (msg.landed_state, now)
+        if mtype == "GPS_GLOBAL_ORIGIN":
+            self._origin = GlobalOrigin(int(msg.latitude), int(msg.longitude), msg.altitude / 1000.0)
+        if mtype == "HOME_POSITION":
+            self._home_alt = msg.altitude / 1000.0
+            if self._origin is None:        # the local origin is home's where no GPS_GLOBAL_ORIGIN comes
+                self._origin = GlobalOrigin(int(msg.latitude), int(msg.longitude), msg.altitude / 1000.0)
         if mtype == "FILE_TRANSFER_PROTOCOL":
             self._last_ftp = now             # a GCS downloading the vehicle's parameters by MAVLink FTP
         if mtype == "PARAM_VALUE":
@@ -839,6 +850,8 @@ class CompanionCore:
             return self._refuse(msg, v, role, now)
         if mtype == "SET_ATTITUDE_TARGET":
             return self._on_setpoint(msg, now)
+        if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
+            return self._on_position_target(msg, now)
         out = [Out(VEHICLE, raw=raw)]
         self.counters.to_vehicle += 1
         if mtype == "PARAM_REQUEST_LIST":
@@ -874,27 +887,68 @@ class CompanionCore:
                 self.system_id, msg.target_component or COMP_AUTOPILOT, param_id(msg).encode(), -1)))
         return out
 
-    def _on_setpoint(self, msg, now: float) -> list[Out]:
+    def _setpoint_refusal(self, msg, now: float) -> list[Out] | None:
+        """The STATUSTEXT for a setpoint addressed to someone else, or None."""
         if msg.target_system not in (self.system_id, 0) or msg.target_component not in (0, COMP_AUTOPILOT):
             self.counters.wrong_target += 1
             return self._say(mavlink.MAV_SEVERITY_WARNING,
-                             f"refused SET_ATTITUDE_TARGET for {msg.target_system}/{msg.target_component}: the "
+                             f"refused {msg.get_type()} for {msg.target_system}/{msg.target_component}: the "
                              f"vehicle is {self.system_id}/{COMP_AUTOPILOT}", key="target", now=now)
+        return None
+
+    def _thrust_refusal(self) -> str | None:
+        """Why no safe SET_ATTITUDE_TARGET can be sent yet (the vehicle would misread its thrust), or None."""
+        if self.thrust_ok is True:
+            return None
+        return ("no vehicle HEARTBEAT yet" if self.dialect is None else
+                "ArduPilot GUID_OPTIONS bit 3 not confirmed: thrust would be a climb-rate demand")
+
+    def _refuse_setpoint(self, why: str, now: float) -> list[Out]:
+        self.counters.refused_setpoint += 1
+        return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused setpoint: {why}", key="setpoint", now=now)
+
+    def _on_setpoint(self, msg, now: float) -> list[Out]:
+        """SET_ATTITUDE_TARGET: thrust + body rates as the nominal (ignored rate axes are zero, as PX4 takes them),
+        or an attitude quaternion with thrust (valid rates as feed-forward) held as the nominal's reference."""
+        wrong = self._setpoint_refusal(msg, now)
+        if wrong is not None:
+            return wrong
         sp = AttitudeTarget.from_msg(msg)
-        why = sp.validate(all_or_no_rates=self.dialect == "ardupilot")
-        if why is None and self.thrust_ok is not True:
-            why = ("no vehicle HEARTBEAT yet" if self.dialect is None else
-                   "ArduPilot GUID_OPTIONS bit 3 not confirmed: thrust would be a climb-rate demand")
-        if why is None and not sp.is_rates_thrust:
-            why = f"type_mask {sp.type_mask}: only thrust + body rates (type_mask 128) can be made safe"
+        why = sp.validate(all_or_no_rates=self.dialect == "ardupilot") or self._thrust_refusal()
+        if why is None and not sp.thrust_valid:
+            why = f"type_mask {sp.type_mask}: thrust ignored (a multicopter's setpoint needs its thrust)"
         if why is not None:
-            self.counters.refused_setpoint += 1
-            return self._say(mavlink.MAV_SEVERITY_WARNING, f"refused setpoint: {why}", key="setpoint", now=now)
+            return self._refuse_setpoint(why, now)
+        if sp.attitude_valid:
+            ff = tuple(v if sp.rate_valid(i) else None for i, v in enumerate(sp.rates))
+            nominal = AttitudeSetpoint(sp.q, sp.thrust, ff, self.profile, self.angle_boost)
+        else:
+            R33 = self.filter.state.R[2][2] if self.filter.state is not None else 1.0
+            nominal = RateCommand(thrust_force(sp.thrust, R33, self.profile, self.angle_boost), *sp.commanded_rates())
+        return self._take_nominal(nominal, sp.time_boot_ms / 1000.0, now)
+
+    def _on_position_target(self, msg, now: float) -> list[Out]:
+        """SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT: resolved to LOCAL_NED on the estimate (relative and body
+        frames from the vehicle's position and yaw now, global ones from its origin) and held as the nominal
+        cascade's reference (law/setpoints.py)."""
+        wrong = self._setpoint_refusal(msg, now)
+        if wrong is not None:
+            return wrong
+        tg = PositionTarget.from_msg(msg)
+        why = tg.validate(global_ok=self._origin is not None) or self._thrust_refusal()
+        state = self.filter.state
+        if why is None and state is None:
+            why = "no state estimate yet (telemetry): a target is resolved on the vehicle's position"
+        if why is not None:
+            return self._refuse_setpoint(why, now)
+        yaw = math.atan2(state.R[1][0], state.R[0][0])
+        ref = resolve(tg, state.pos, yaw, self._origin, self._home_alt)
+        self.counters.targets += 1
+        return self._take_nominal(ReferenceSetpoint(ref, yaw, self.profile, self.model), tg.time_boot_ms / 1000.0, now)
+
+    def _take_nominal(self, nominal, stamp: float, now: float) -> list[Out]:
+        """A valid setpoint is the newest nominal: answered now or with the next tick."""
         self.counters.nominal += 1
-        R33 = self.filter.state.R[2][2] if self.filter.state is not None else 1.0
-        F = thrust_force(sp.thrust, R33, self.profile, self.angle_boost)
-        nominal = RateCommand(F, *sp.rates)
-        stamp = sp.time_boot_ms / 1000.0
         self._nominal_stamp = stamp
         if self._nominal_wall is not None:
             self._nominal_gaps.append(now - self._nominal_wall)

@@ -5,7 +5,8 @@ offboard app and untrusted: it is the reason the companion exists.  The **GCS** 
 Every message from the ground gets one of three verdicts:
 
 * **forwarded** unchanged to the vehicle;
-* **made safe**: a SET_ATTITUDE_TARGET is replaced by the filtered one (companion/runtime/core.py);
+* **made safe**: a SET_ATTITUDE_TARGET or SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT is replaced by the
+  filtered SET_ATTITUDE_TARGET (companion/runtime/core.py, companion/law/setpoints.py);
 * **refused**: not forwarded, answered the way its protocol expects a refusal (COMMAND_ACK DENIED,
   MISSION_ACK DENIED, PARAM_VALUE with the unchanged value), said in a STATUSTEXT and counted.
 
@@ -26,13 +27,15 @@ from dataclasses import dataclass
 COMMANDER, GCS = "commander", "gcs"
 FORWARD, SAFE, REFUSE = "forwarded", "made safe", "refused"
 
+# Setpoints the filter makes safe (either role): each becomes the nominal of one safe SET_ATTITUDE_TARGET.
+SAFE_SETPOINTS = ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT")
 # Setpoints the filter cannot make safe: they would bypass the barriers (either role, unless configured).
-BYPASS_SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
-                    "SET_ACTUATOR_CONTROL_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE")
+BYPASS_SETPOINTS = ("SET_ACTUATOR_CONTROL_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE")
 
 # The commander's refused message families, each with its reason.
 _REFUSED_FAMILIES = (
-    (BYPASS_SETPOINTS, "it would bypass the barriers (only SET_ATTITUDE_TARGET is made safe)"),
+    (BYPASS_SETPOINTS, "it would bypass the barriers (attitude and position targets are made safe; actuator and "
+                       "manual inputs cannot be)"),
     (("MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
       "MISSION_WRITE_PARTIAL_LIST"), "a mission (or ArduPilot's guided MISSION_ITEM) flies outside the filter"),
     (("PARAM_SET", "PARAM_EXT_SET", "PARAM_MAP_RC"), "the vehicle's parameters are the operator's"),
@@ -120,7 +123,7 @@ def message_verdict(mtype: str, role: str, allow: tuple[str, ...] = (), deny: tu
     ``allow``/``deny``: the configuration's additions to the commander's allow-list and removals from it."""
     if role == COMMANDER and mtype in deny:
         return Verdict(REFUSE, "denied by the configuration", mtype)
-    if mtype == "SET_ATTITUDE_TARGET":
+    if mtype in SAFE_SETPOINTS:
         return Verdict(SAFE, key=mtype)
     if mtype in BYPASS_SETPOINTS:
         return (Verdict(FORWARD, "allowed by the configuration", mtype) if mtype in allow
@@ -212,7 +215,10 @@ def allow_error(names, mavlink) -> str | None:
 
 def table() -> str:
     """The policy as the README's table (markdown)."""
-    rows = [("SET_ATTITUDE_TARGET", SAFE, SAFE, "filtered through the barrier QPs; the vehicle gets the safe one"),
+    rows = [("SET_ATTITUDE_TARGET (rates, or a quaternion through the vehicle's attitude loop)", SAFE, SAFE,
+             "filtered through the barrier QPs; the vehicle gets the safe one (thrust + body rates)"),
+            ("SET_POSITION_TARGET_LOCAL_NED, _GLOBAL_INT (position, velocity, acceleration, yaw, yaw rate)", SAFE, SAFE,
+             "the nominal cascade's reference; the vehicle gets the safe SET_ATTITUDE_TARGET"),
             (", ".join(BYPASS_SETPOINTS), REFUSE, REFUSE, _REFUSED_MESSAGE[BYPASS_SETPOINTS[0]]
              + "; `allow` in the config lets one through")]
     rows.append(("QS_* PARAM_SET (any component)", REFUSE, "signed only (with a key); else refused unless "

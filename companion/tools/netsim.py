@@ -160,13 +160,14 @@ def _decode(parser: mavlink.MAVLink, data: bytes) -> list:
 
 def fly(scn: Scenario, *, faults: dict[str, Faults] | None = None, fault_seed: int = 1, seed: int | None = None,
         rate_hz: float = 250.0, noise: float | None = None, cpu: Cpu = Cpu(), timeout: float | None = None,
-        progress=None, packed: bool = True) -> NetResult:
+        progress=None, packed: bool = True, setpoint: str = "rates") -> NetResult:
     """Fly ``scn`` through plant + companion + pilot in virtual time; judged on the plant's truth.
 
     ``faults``: per direction (:data:`.faultproxy.AB` plant → companion, :data:`.faultproxy.BA` back), as the
     fault proxy between them with ``fault_seed``; ``seed``, ``noise``: the plant's (default the scenario's);
     ``timeout``: virtual s before the flight is stopped (default the scenario's duration + 30); ``packed``: the
-    plant sends a tick's telemetry in one datagram (as it does), else one datagram per message (through MAVProxy)."""
+    plant sends a tick's telemetry in one datagram (as it does), else one datagram per message (through MAVProxy);
+    ``setpoint``: the kind the pilot sends (``fly --setpoint``)."""
     profile = load_profile(scn.profile)
     check_events(scn, profile)
     noise = scn.noise if noise is None else noise
@@ -186,7 +187,7 @@ def fly(scn: Scenario, *, faults: dict[str, Faults] | None = None, fault_seed: i
     core = make_core(profile, cfg, scn.barriers, noise_scale=1.0 if noise else 0.0)
     core.defer = True
     comp_enc = new_encoder(PLANT_SYSTEM, COMP_ONBOARD_COMPUTER)
-    pilot = Pilot(scn, profile, now=0.0, clock="vehicle")
+    pilot = Pilot(scn, profile, now=0.0, clock="vehicle", setpoint=setpoint)
     pilot_enc = new_encoder(PILOT_SYSTEM, PILOT_COMPONENT)
     parse_plant, parse_comp_v, parse_comp_g, parse_pilot = _parser(), _parser(), _parser(), _parser()
     notes: list[str] = []

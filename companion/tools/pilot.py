@@ -65,20 +65,26 @@ from array import array
 from collections import deque
 from dataclasses import dataclass
 
-from mavlink_msgs.attitude import euler_to_quat, euler_to_rotmat
+from mavlink_msgs.attitude import euler_to_quat, euler_to_rotmat, rotmat_to_quat, wrap_pi
 from mavlink_msgs.dialect import (ARDUCOPTER_MODE_GUIDED, COMP_ONBOARD_COMPUTER, PX4_MAIN_MODE_OFFBOARD,
                                   mavlink)
 from mavlink_msgs.link import wait_any
-from mavlink_msgs.messages import AttitudeTarget, heartbeat, nonfinite_fields, param_id
+from mavlink_msgs.messages import RATES_IGNORE, AttitudeTarget, heartbeat, nonfinite_fields, param_id
+from mavlink_msgs.position_target import (ACCEL_IGNORE, BODY_NED, LOCAL_NED, POSITION_IGNORE, YAW_IGNORE,
+                                          YAW_RATE_IGNORE, PositionTarget)
 from mavlink_msgs.profile import Profile
 from mavlink_msgs.scenario import Scenario
 
-from ..law.nominal import nominal_command
+from ..law.nominal import attitude_for, cascade_acceleration, cascade_thrust_tilt, nominal_command
 from ..law.thrust import thrust_command
 from ..law.state import Model, VehicleState
 from .metrics import BarrierFigures, barrier_figures
 
 SYSTEM_ID, COMPONENT_ID = 245, 190        # MAVSDK's ids on the wire (peers.md)
+SETPOINT_KINDS = ("rates", "attitude", "velocity", "position", "body-velocity")   # --setpoint (Pilot._setpoint_msg)
+POSITION_TARGET_FULL = YAW_RATE_IGNORE                         # position, velocity, acceleration and yaw
+VELOCITY_YAW = POSITION_IGNORE | ACCEL_IGNORE | YAW_RATE_IGNORE  # MAVSDK set_velocity_ned
+VELOCITY_YAW_RATE = POSITION_IGNORE | ACCEL_IGNORE | YAW_IGNORE  # MAVSDK set_velocity_body
 AUTOPILOT_COMPONENT = 1
 HEARTBEAT_S = 1.0                          # wall
 ARM_TRIES = 4                              # MAVSDK: 4 sends 0.5 s apart
@@ -236,7 +242,10 @@ class Pilot:
                  rate_hz: float | None = None, duration: float | None = None,
                  connect_timeout: float = 10.0, telemetry_timeout: float = 3.0, now: float = 0.0,
                  clock: str = "offboard", arm_timeout: float = 0.0, safe_tolerance: float = SAFE_TOLERANCE,
-                 ready_grace: float = READY_GRACE_S):
+                 ready_grace: float = READY_GRACE_S, setpoint: str = "rates"):
+        if setpoint not in SETPOINT_KINDS:
+            raise ValueError(f"setpoint must be one of {', '.join(SETPOINT_KINDS)}, got {setpoint!r}")
+        self.setpoint = setpoint
         self.scn = scenario
         self.profile = profile
         self.model = Model.from_profile(profile)
@@ -870,13 +879,7 @@ class Pilot:
             r_d, v_d, a_d = ref.position(0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
             yaw_d = ref.yaw_at(0.0)
         s = self._state()
-        cmd = nominal_command(s, r_d, v_d, a_d, yaw_d, self.profile.control, self.model,
-                              self.profile.actuator.thrust_max)
-        # ArduCopter boosts thrust by 1/cos(tilt) (ATC_ANGLE_BOOST, its default): send F·R33's worth.
-        thrust = thrust_command(cmd.F, s.R[2][2], self.profile, angle_boost=not self.px4)
-        sp = AttitudeTarget.rates_thrust(cmd.p, cmd.q, cmd.r, thrust, time_boot_ms=ms,
-                                         target_system=self.target_system,
-                                         target_component=AUTOPILOT_COMPONENT).to_msg()
+        sp = self._setpoint_msg(s, r_d, v_d, a_d, yaw_d, ms)
         out.append(sp)
         self._last_ms, self._last_sp = ms, sp
         if self._stream_start_ms is None:
@@ -891,6 +894,46 @@ class Pilot:
                 self._next_progress += PROGRESS_S
                 self._note("progress", "fly: t={:5.2f} s  pos {:+.2f},{:+.2f},{:+.2f}  ref {:+.2f},{:+.2f},{:+.2f}"
                            "  |e| {:.3f} m".format(self.t, *s.pos, *r_d, err))
+
+
+    def _setpoint_msg(self, s, r_d, v_d, a_d, yaw_d, ms: int):
+        """The tick's setpoint of the kind ``--setpoint`` asks for, all from the same nominal cascade (paper §III-B):
+
+        * rates: its thrust and body rates (SET_ATTITUDE_TARGET type_mask 128);
+        * attitude: its thrust and the attitude it steers to (R13, R23 of eq:pq_cmd's target and ψ_d) as a
+          quaternion, rates ignored (type_mask 7: MAVSDK's set_attitude);
+        * position: the reference itself, position + velocity + acceleration + yaw in LOCAL_NED (MAVROS setpoint_raw);
+        * velocity: v_d + (Kp/Kd)(r_d − r) and yaw in LOCAL_NED (MAVSDK's set_velocity_ned), the velocity for which
+          the cascade's Kd(v − ṙ) is its PD;
+        * body-velocity: that velocity turned into the heading frame and a yaw rate, BODY_NED (set_velocity_body)."""
+        c = self.profile.control
+        kind = self.setpoint
+        if kind in ("rates", "attitude"):
+            cmd = nominal_command(s, r_d, v_d, a_d, yaw_d, c, self.model, self.profile.actuator.thrust_max)
+            # ArduCopter boosts thrust by 1/cos(tilt) (ATC_ANGLE_BOOST, its default): send F·R33's worth.
+            thrust = thrust_command(cmd.F, s.R[2][2], self.profile, angle_boost=not self.px4)
+            if kind == "rates":
+                return AttitudeTarget.rates_thrust(cmd.p, cmd.q, cmd.r, thrust, time_boot_ms=ms,
+                                                   target_system=self.target_system,
+                                                   target_component=AUTOPILOT_COMPONENT).to_msg()
+            acc = cascade_acceleration(s, r_d, v_d, a_d, c)
+            _F, R13, R23 = cascade_thrust_tilt(s, acc, c, self.model, self.profile.actuator.thrust_max)
+            q = rotmat_to_quat(attitude_for(R13, R23, yaw_d))
+            return AttitudeTarget(ms, RATES_IGNORE, q, (0.0, 0.0, 0.0), thrust, self.target_system,
+                                  AUTOPILOT_COMPONENT).to_msg()
+        zero = (0.0, 0.0, 0.0)
+        if kind == "position":
+            return PositionTarget(ms, LOCAL_NED, POSITION_TARGET_FULL, r_d, v_d, a_d, yaw_d, 0.0, self.target_system,
+                                  AUTOPILOT_COMPONENT).to_msg()
+        vel = tuple(v_d[i] + c.kp[i] / c.kd[i] * (r_d[i] - s.pos[i]) for i in range(3))
+        if kind == "velocity":
+            return PositionTarget(ms, LOCAL_NED, VELOCITY_YAW, zero, vel, zero, yaw_d, 0.0, self.target_system,
+                                  AUTOPILOT_COMPONENT).to_msg()
+        yaw = math.atan2(s.R[1][0], s.R[0][0])
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        body = (cy * vel[0] + sy * vel[1], -sy * vel[0] + cy * vel[1], vel[2])
+        return PositionTarget(ms, BODY_NED, VELOCITY_YAW_RATE, zero, body, zero, 0.0, c.yaw_p * wrap_pi(yaw_d - yaw),
+                              self.target_system, AUTOPILOT_COMPONENT).to_msg()
 
 
 def drive(pilot: Pilot, link, flush, operator=None) -> bool:
