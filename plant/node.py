@@ -15,7 +15,8 @@ non-finite or out-of-range fields, invalid type_masks) never stops the plant: it
 rejected setpoints are never applied, and a rate-limited STATUSTEXT (and a stderr line) says so.
 
 Clock (design.md §5), timestamps always sim time:
-* real time: the sim follows the wall clock × ``speed``; inputs are polled between ticks.  With
+* real time: the sim follows the wall clock × ``speed``; inputs are polled between ticks and applied
+  in arrival order (a setpoint before the DO_SET_MODE right behind it in the same read).  With
   ``start_on_setpoint`` (the default for a scenario's airborne start) the clock starts, as in
   lockstep, with the first valid SET_ATTITUDE_TARGET: the scenario's initial state is where the
   controller takes over.
@@ -300,14 +301,21 @@ class Node:
         self.counters.foreign += 1
         return False
 
-    def poll(self) -> list[AttitudeTarget]:
-        """Handle everything pending; return the valid setpoints addressed to us, oldest first."""
+    def poll(self, apply=None) -> list[AttitudeTarget]:
+        """Handle everything pending; return the valid setpoints addressed to us, oldest first.
+
+        With ``apply`` (real time) each is applied as it comes, in order with the commands around it: a setpoint
+        and the OFFBOARD switch right behind it in one read (MAVSDK's offboard start: one setpoint, then
+        DO_SET_MODE at once) are taken in that order, as PX4 does, so the switch sees the setpoint."""
         out = []
         for link in self.links:
             for rx in link.recv():
                 sp = self.receive(rx.msg)
                 if sp is not None:
-                    out.append(sp)
+                    if apply is not None:
+                        apply(sp)
+                    else:
+                        out.append(sp)
         return out
 
     def receive(self, msg) -> AttitudeTarget | None:
@@ -570,8 +578,7 @@ class Node:
                 wall0, steps0 = time.monotonic(), v.steps
                 target = v.steps
             self.advance_to(target, 10 * spt)
-            for sp in self.poll():
-                self.apply_setpoint(sp)
+            self.poll(apply=self.apply_setpoint)
             self.report()
             if v.steps >= target:    # caught up: sleep until the next tick is due, waking for input
                 due = wall0 + ((v.steps // spt + 1) * spt - steps0) / rate
