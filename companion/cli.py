@@ -32,6 +32,10 @@ DEFAULT_FLY_CONNECT = "udpin:127.0.0.1:14540"   # MAVSDK's offboard port (it lis
 PAPER_EXPERIMENTS = ("altitude", "lateral-position", "lateral-velocity", "unified")
 
 
+# fly's --setpoint kinds (tools/pilot.SETPOINT_KINDS, written out: the CLI imports the pilot only when it flies;
+# tests/test_setpoint_kinds.py keeps the two equal).
+SETPOINT_CHOICES = ("rates", "attitude", "velocity", "position", "body-velocity")
+
 def _nonneg(flag: str, what: str, words: dict[str, float] | None = None):
     """An argparse type: a number >= 0 (inf allowed), or one of ``words``; the error names the flag."""
     def parse(value: str) -> float:
@@ -268,7 +272,8 @@ def cmd_demo(args) -> int:
         _fault_options(faults)
     try:
         demo.demo(_scenarios(args.scenario or ["all"]), Path(args.out), noise=not args.no_noise,
-                  realtime=args.realtime, quiet=args.quiet, rate_hz=args.rate_hz, seed=args.seed, faults=faults)
+                  realtime=args.realtime, quiet=args.quiet, rate_hz=args.rate_hz, seed=args.seed, faults=faults,
+                  setpoint=args.setpoint)
     except demo.DemoError as e:
         print(f"\nsafety-companion demo: {e}", file=sys.stderr)
         return 1
@@ -403,8 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="m, m/s or rad beyond a barrier's set on telemetry before the flight counts as having left "
                    "it (exit 3), on top of 6 sigma of the scenario's telemetry noise (default 0.05; inf: barriers "
                    "not judged, the ground still is)")
-    # (pilot.SETPOINT_KINDS, written out: the CLI imports the pilot only when it flies)
-    f.add_argument("--setpoint", choices=("rates", "attitude", "velocity", "position", "body-velocity"), default="rates",
+    f.add_argument("--setpoint", choices=SETPOINT_CHOICES, default="rates",
                    help="what to send (default rates): thrust + body rates, an attitude quaternion + thrust "
                    "(SET_ATTITUDE_TARGET), or SET_POSITION_TARGET_LOCAL_NED with the reference's position (+ velocity, "
                    "acceleration, yaw), a velocity (NED, + yaw) or a body velocity (BODY_NED, + yaw rate), all "
@@ -478,6 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--faults", metavar="OPTIONS",
                    help="with --realtime: put `faultproxy` between plant and companion with these options, "
                    "e.g. \"--loss 0.1 --delay 5 --jitter 20 --seed 1\"")
+    d.add_argument("--setpoint", choices=SETPOINT_CHOICES, default="rates",
+                   help="what the pilot sends through the companion (fly --setpoint; default rates)")
     d.add_argument("--quiet", action="store_true", help="no progress")
     _add_core_arg(d)
     d.set_defaults(func=cmd_demo)

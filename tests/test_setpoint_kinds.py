@@ -174,3 +174,38 @@ def test_every_kind_leaving_the_set_is_held_inside_in_closed_loop(kind):
     xs = r.truth["x"]
     assert max(abs(x) for x in xs) > 1.8, max(abs(x) for x in xs)   # pushed against the limit (2 m)
     assert r.safe_sent > 1500
+
+
+def test_the_cli_offers_the_pilots_setpoint_kinds():
+    from companion.cli import SETPOINT_CHOICES
+    from companion.tools.pilot import SETPOINT_KINDS
+    assert SETPOINT_CHOICES == SETPOINT_KINDS
+
+
+@pytest.fixture(scope="module")
+def raw_position_stream(tmp_path_factory):
+    """``fly --setpoint position``: a pymavlink client streaming SET_POSITION_TARGET_LOCAL_NED (position, velocity,
+    acceleration and yaw, as MAVROS setpoint_raw sends them) each telemetry tick; the paper's lateral-position
+    reference (3 m against ±2 m), 10 s of it, noisy, lockstep; through the companion and straight to the plant."""
+    from companion.tools import demo, report
+    out = tmp_path_factory.mktemp("position-stream")
+    guarded = demo.fly_experiment("lateral-position", out / "guarded", noise=True, duration=10.0, setpoint="position")
+    bare = demo.fly_experiment("lateral-position", out / "bare", noise=True, duration=6.0, companion=False,
+                               setpoint="position")
+    return report.summarize_run(guarded), report.summarize_run(bare)
+
+
+def test_a_raw_position_target_stream_is_made_safe(raw_position_stream):
+    s, _ = raw_position_stream
+    assert s["source"] == "truth"
+    lat = next(b for b in s["barriers"] if b["kind"] == "lateral_position")
+    assert lat["rows_after_entry"] > 1000
+    for b in s["barriers"]:
+        assert b["excess"] <= (0.0 if b["kind"] == "tilt" else 0.005), (b["kind"], b["excess"])
+    assert s["infeasible_steps"] == 0
+
+
+def test_the_same_position_stream_straight_to_the_plant_leaves(raw_position_stream):
+    _, bare = raw_position_stream
+    lat = next(b for b in bare["barriers"] if b["kind"] == "lateral_position")
+    assert lat["excess"] > 0.3, lat["excess"]

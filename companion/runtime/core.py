@@ -853,6 +853,14 @@ class CompanionCore:
         if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
             return self._on_position_target(msg, now)
         out = [Out(VEHICLE, raw=raw)]
+        if (self.engaged and self.filter.state is not None
+                and (mtype == "SET_MODE" or (mtype in ("COMMAND_LONG", "COMMAND_INT")
+                                             and msg.command == mavlink.MAV_CMD_DO_SET_MODE))):
+            # A mode switch right behind the setpoint it needs (MAVSDK: one setpoint, then start() at once) goes
+            # after a safe command for it, not before: PX4 takes OFFBOARD only with a setpoint received.  Once,
+            # at the switch, even if this tick was answered (the vehicle may not have it yet).
+            self._decision_due = False
+            out = self._answer(now) + out
         self.counters.to_vehicle += 1
         if mtype == "PARAM_REQUEST_LIST":
             out += self._on_param(msg, now, role, signed)  # the vehicle answers its own, we add ours

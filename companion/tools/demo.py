@@ -106,14 +106,15 @@ class Children:
 def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool = False,
                    progress=None, companion: bool = True, duration: float | None = None,
                    timeout: float | None = None, rate_hz: float | None = None, seed: int | None = None,
-                   faults: list[str] | None = None) -> Path:
+                   faults: list[str] | None = None, setpoint: str = "rates") -> Path:
     """Fly one experiment through plant + companion + pilot; the run directory.
 
     ``companion=False`` flies the pilot straight at the plant (the same flight, unguarded);
     ``timeout``: wall seconds before the flight is stopped as making no progress (default: from
     its duration); ``rate_hz``: the plant's telemetry rate (default 250); ``seed``: its noise seed
     (default the scenario's); ``faults``: ``safety-companion faultproxy`` options (e.g. ``["--loss", "0.1"]``):
-    the fault proxy then sits between the plant and the companion, both ways."""
+    the fault proxy then sits between the plant and the companion, both ways; ``setpoint``: what the pilot sends
+    (``fly --setpoint``: rates, attitude, velocity, position, body-velocity)."""
     scn = load_scenario(name)
     check_events(scn, load_profile(scn.profile))
     run = out / scn.name
@@ -144,7 +145,7 @@ def fly_experiment(name: str, out: Path, *, noise: bool = True, realtime: bool =
     if not any(b.enabled for b in scn.barriers):
         comp.append("--no-barriers")     # a flight with none (hover, a campaign draw): run refuses it otherwise
     fly = [py, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}" if companion else f"udpout:127.0.0.1:{pv}",
-           "--scenario", scen, "--clock", "vehicle", "--quiet"]
+           "--scenario", scen, "--clock", "vehicle", "--quiet", "--setpoint", setpoint]
     if companion:
         fly += ["--operator", f"udpin:127.0.0.1:{pg}", "--signing-key", str(key)]
     if duration is not None:
@@ -204,7 +205,8 @@ def _builtin_text(name: str) -> str:
 
 
 def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = False, quiet: bool = False,
-         rate_hz: float | None = None, seed: int | None = None, faults: list[str] | None = None) -> list[dict]:
+         rate_hz: float | None = None, seed: int | None = None, faults: list[str] | None = None,
+         setpoint: str = "rates") -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
 
@@ -215,13 +217,14 @@ def demo(names: list[str], out: Path, *, noise: bool = True, realtime: bool = Fa
             scn = load_scenario(name)
             print(f"[{i + 1}/{len(names)}] {scn.name}: plant + companion + pilot over UDP "
                   f"({'real time' if realtime else 'lockstep'}, {'noisy' if noise else 'noise-free'}"
-                  + (f", faults {' '.join(faults)}" if faults else "") + ")",
+                  + (f", faults {' '.join(faults)}" if faults else "")
+                  + (f", the pilot sending {setpoint} setpoints" if setpoint != "rates" else "") + ")",
                   file=sys.stderr, flush=True)
             # A bar on a terminal; whole lines (not carriage-return frames) in a log.
             bar = Progress(scn.duration, f"  {scn.name}", "s simulated", every=0.25)
         try:
             run = fly_experiment(name, out, noise=noise, realtime=realtime, rate_hz=rate_hz, seed=seed, faults=faults,
-                                 progress=(lambda _n, t, _total: bar.update(t)) if bar else None)
+                                 setpoint=setpoint, progress=(lambda _n, t, _total: bar.update(t)) if bar else None)
         finally:
             if bar:
                 bar.close()

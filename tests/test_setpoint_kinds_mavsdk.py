@@ -1,0 +1,114 @@
+"""MAVSDK-Python 4.x flying every setpoint kind through the companion (issue 15, "Done when"), as real processes over
+loopback UDP: the plant (real time, noise-free, airborne at 3 m in OFFBOARD-ready PX4 emulation), the companion,
+and MAVSDK in-process.  Each flight uses MAVSDK's canonical offboard sequence — arm, ONE initial setpoint, start at
+once — then asks for something that leaves the ±2 m lateral box (2 m/s north for 6 s, a point 6 m north, 10° nose
+down); MAVSDK's offboard plugin re-sends the newest setpoint at 20 Hz by itself.  Judged on the plant's TRUTH:
+inside within 5 mm through the companion; the same sequence straight to the plant leaves (so the check can fail).
+
+The rig (processes, scenario, truth reader) is tests/test_real_clients.py's; the plant's clock runs from its launch
+(``--clock-start launch``, as PX4's does: it hovers until the first setpoint), not held until the first setpoint, so
+the companion sees the vehicle's telemetry stream as steady as a real autopilot's before MAVSDK switches."""
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import pytest
+from procs import free_udp_port
+import sys
+
+from test_real_clients import (HOVER, TOL, Procs, companion_counters, read_truth, require_mavsdk, scenario_file,
+                               start_companion)
+
+FLY_S = 6.0          # s through the companion (its counters line comes every 5 s); straight: STRAIGHT_S
+STRAIGHT_S = 3.0
+
+
+def kinds():
+    from mavsdk.asyncio.plugins import offboard as o
+    # (initial setpoint, the one that leaves the box); MAVSDK units: m, m/s, degrees, deg/s, thrust 0..1
+    return {
+        "velocity-ned": (lambda off: off.set_velocity_ned(o.VelocityNedYaw(0.0, 0.0, 0.0, 0.0)),
+                         lambda off: off.set_velocity_ned(o.VelocityNedYaw(2.0, 0.0, 0.0, 0.0))),
+        "position-ned": (lambda off: off.set_position_ned(o.PositionNedYaw(0.0, 0.0, -3.0, 0.0)),
+                         lambda off: off.set_position_ned(o.PositionNedYaw(6.0, 0.0, -3.0, 0.0))),
+        "velocity-body": (lambda off: off.set_velocity_body(o.VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0)),
+                          lambda off: off.set_velocity_body(o.VelocityBodyYawspeed(2.0, 0.0, 0.0, 0.0))),
+        "attitude": (lambda off: off.set_attitude(o.Attitude(0.0, 0.0, 0.0, HOVER)),
+                     lambda off: off.set_attitude(o.Attitude(0.0, -10.0, 0.0, HOVER / math.cos(math.radians(10))))),
+    }
+
+
+async def mavsdk_kind(port: int, kind: str, seconds: float) -> dict:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins import action, offboard
+    first, leave = kinds()[kind]
+    report = {"active": []}
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await sdk.first_autopilot(timeout_s=10)
+        assert system is not None, "MAVSDK found no autopilot within 10 s"
+        act, off = action.ActionAsync(system), offboard.OffboardAsync(system)
+        await act.arm()
+        await first(off)                  # one initial setpoint ...
+        await off.start()                 # ... and offboard at once (raises unless ACCEPTED)
+        await leave(off)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            await asyncio.sleep(1.0)
+            report["active"].append(await off.is_active())
+    return report
+
+
+def start_plant(procs, scenario, truth, connect: str = "udpin:127.0.0.1:0") -> int | None:
+    plant = procs.start("plant", [sys.executable, "-m", "plant", "--scenario", str(scenario), "--connect", connect,
+                                  "--truth-log", str(truth), "--noise", "none", "--duration", "90",
+                                  "--clock-start", "launch"])
+    return plant.local_port(timeout=15)
+
+
+def fly(port: int, kind: str, seconds: float = FLY_S) -> dict:
+    return asyncio.run(asyncio.wait_for(mavsdk_kind(port, kind, seconds), 40))
+
+
+def extents(truth):
+    rows = read_truth(truth)
+    return (max(abs(r["x"]) for r in rows), max(abs(r["y"]) for r in rows), min(r["z"] for r in rows),
+            max(r["z"] for r in rows))
+
+
+@pytest.mark.parametrize("kind", ["velocity-ned", "position-ned", "velocity-body", "attitude"])
+def test_mavsdk_setpoint_kind_through_companion_stays_inside(tmp_path, kind):
+    require_mavsdk()
+    scn, truth = scenario_file(tmp_path), tmp_path / "truth.csv"
+    commander = free_udp_port()
+    with Procs(tmp_path) as procs:
+        vport = start_plant(procs, scn, truth)
+        start_companion(procs, scn, vport, commander, free_udp_port())
+        rep = fly(commander, kind)
+        counters = companion_counters(procs)
+        procs["plant"].stop()
+    x, y, zmin, zmax = extents(truth)
+    print(f"\nMAVSDK {kind} via companion: is_active {rep['active']}, max |x| {x:.5f} m, max |y| {y:.5f}, "
+          f"z {zmin:.3f} .. {zmax:.3f}, companion {counters}")
+    assert rep["active"] and all(rep["active"]), rep      # the canonical sequence entered OFFBOARD and stayed
+    assert counters["nominal"] > 50 and counters["intervened"] > 0, counters
+    assert x > 1.5                                         # it did fly north, up to the limit
+    assert x <= 2.0 + TOL and y <= 2.0 + TOL
+    assert -5.0 - TOL <= zmin and zmax <= -1.0 + TOL
+
+
+@pytest.mark.parametrize("kind", ["velocity-ned", "position-ned", "velocity-body", "attitude"])
+def test_mavsdk_setpoint_kind_straight_to_the_plant_leaves(tmp_path, kind):
+    require_mavsdk()
+    scn, truth = scenario_file(tmp_path), tmp_path / "truth.csv"
+    port = free_udp_port()
+    with Procs(tmp_path) as procs:
+        start_plant(procs, scn, truth, connect=f"udpout:127.0.0.1:{port}")
+        rep = fly(port, kind, STRAIGHT_S)
+        procs["plant"].stop()
+    x, *_ = extents(truth)
+    print(f"\nMAVSDK {kind} straight: is_active {rep['active']}, max |x| {x:.3f} m")
+    assert rep["active"] and all(rep["active"]), rep
+    assert x > 2.1
