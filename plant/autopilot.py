@@ -6,12 +6,16 @@ values with the simulated time and is asked, at physics rate, for the thrust and
 * Modes (``Dialect``): PX4 emulation by default — custom_mode = main << 16 | sub << 24, OFFBOARD is
   main mode 6; ``--dialect ardupilot`` uses ArduCopter numbers, GUIDED = 4.  In every mode other than
   OFFBOARD/GUIDED an armed vehicle does the same thing: level hover hold (below).
-* SET_ATTITUDE_TARGET is followed only while armed and in OFFBOARD/GUIDED.  Like PX4, OFFBOARD is
-  refused unless a setpoint arrived within the setpoint timeout.  Body rates go to the rate loop
-  (an ignored axis is commanded to zero); a quaternion goes through the attitude P loop, with any
-  valid body rates as feed-forward; ``thrust`` maps to newtons through the profile's thrust curve.
-* Setpoint timeout (PX4: COM_OF_LOSS_T): no setpoint for ``setpoint_timeout`` s (sim time) in OFFBOARD
-  → the offboard-loss failsafe COM_OBL_RC_ACT, as PX4 v1.14+ (failsafe.cpp ``checkModeFallback``):
+* Setpoints (SET_ATTITUDE_TARGET, and the position targets below) are followed only while armed and in
+  OFFBOARD/GUIDED; the newest of either kind is the one flown.  Like PX4, OFFBOARD is refused unless a setpoint
+  of any kind (attitude, rates, position/velocity/acceleration target, zero-velocity target) arrived within the
+  setpoint timeout: MAVSDK's offboard start — one setpoint, then the switch at once — is accepted (the node
+  applies input in arrival order).  PX4 takes setpoints in any mode and flies the newest once in OFFBOARD.
+  SET_ATTITUDE_TARGET: body rates go to the rate loop (an ignored axis is commanded to zero); a quaternion goes
+  through the attitude P loop, with any valid body rates as feed-forward; ``thrust`` maps to newtons through
+  the profile's thrust curve.
+* Setpoint timeout (PX4: COM_OF_LOSS_T): no setpoint of any kind for ``setpoint_timeout`` s (sim time) in
+  OFFBOARD → the offboard-loss failsafe COM_OBL_RC_ACT, as PX4 v1.14+ (failsafe.cpp ``checkModeFallback``):
   0 Position mode (PX4's default) and 5 Hold brake to a stop and hold the point where they stopped
   (the position hold below), at the altitude held; 1 Altitude mode levels and holds altitude (it
   drifts horizontally); 4 Land brakes, descends at MPC_LAND_SPEED and disarms COM_DISARM_LAND s after
@@ -21,10 +25,26 @@ values with the simulated time and is asked, at physics rate, for the thrust and
   stays OFFBOARD; like PX4's mode fallback (ClearCondition::WhenConditionClears) the failsafe clears
   when setpoints come again, and OFFBOARD resumes.  PX4 emulated with manual control present (what
   the parameter is for); without RC, PX4 replaces actions 0–2 by NAV_RCL_ACT's.
-* A zero-velocity SET_POSITION_TARGET_LOCAL_NED (MAVSDK's set_velocity_ned(0, 0, 0), ArduPilot GUIDED's
-  velocity target; the companion sends it to ArduCopter when it cannot fly its law: :meth:`accept_stop`)
-  in OFFBOARD/GUIDED brakes to a stop and holds there (the brake below) until the next attitude target.  Other
-  position targets are refused by the node (the setpoint-kinds issue).
+* Position targets, SET_POSITION_TARGET_LOCAL_NED and _GLOBAL_INT (issue 15; mavlink_msgs/position_target.py):
+  checked (:meth:`Autopilot.position_target_problem`: NaN, out of range, unknown bits, FORCE_SET, a frame that is
+  not the message's kind or not supported, a body frame with half a horizontal pair, a global point beyond
+  10 km: the node refuses them with the reason), resolved once when they arrive to a LOCAL_NED reference
+  (relative and body frames from the TRUE position and yaw then; global ones from the origin the plant
+  publishes, plant/geo.py's home) and flown by :func:`position_control`, PX4's multicopter position controller
+  (PositionControl.cpp v1.14, its default gains): per axis position P (MPC_XY_P 0.95, MPC_Z_P 1.0) → velocity,
+  plus the target's velocity as feed-forward (velocity-only axes take it), limited (MPC_XY_VEL_MAX 12 m/s, the
+  position part first; MPC_Z_VEL_MAX_UP / _DN from the parameter table) → velocity PI (MPC_XY_VEL_P_ACC 1.8,
+  MPC_Z_VEL_P_ACC 4.0; I 0.4 / 2.0, no D) → acceleration, plus the target's acceleration (acceleration-only
+  axes take only it) → tilt limited to MPC_TILTMAX_AIR 45° → thrust (vertical first at the thrust limit) and an
+  attitude at the target's yaw (its yaw rate as feed-forward), or at a yaw moving at the target's yaw rate, or
+  at the yaw held → the attitude P loop and the rate loop below.  The controller runs once per telemetry tick
+  (PX4's runs on each position estimate), the attitude and rate loops at physics rate.  An axis the target
+  gives nothing for is held where it was.  ArduCopter GUIDED flies them with the same controller (its own
+  AC_PosControl gains differ; the vertical limits are WPNAV_SPEED_UP / _DN).
+* A zero-velocity SET_POSITION_TARGET_LOCAL_NED with everything else ignored (messages.is_stop_target,
+  ArduPilot GUIDED's velocity target; the companion sends it to ArduCopter when it cannot fly its law:
+  :meth:`accept_stop`) in OFFBOARD/GUIDED brakes to a stop and holds there (the brake below) until the next
+  setpoint, as it always has; PX4 also takes it before OFFBOARD (it counts for entering it).
 * Brake: the lean demand is −BRAKE_GAIN·v (|a| ≤ XY_ACC_MAX) until the horizontal speed is below
   BRAKE_CAPTURE_V; only then is the hold point captured, so the hold does not pull the vehicle back
   to where the failsafe began.
@@ -46,9 +66,16 @@ ArduCopter GUIDED (``dialect="ardupilot"``), as ArduCopter/mode_guided.cpp and G
   when ATC_ANGLE_BOOST is 1 (AC_AttitudeControl_Multi::get_throttle_boosted); without it, a
   climb-rate demand (thrust − 0.5)·2·WPNAV_SPEED_UP (or _DN below 0.5), tracked by an altitude
   target that moves at that rate (a P loop on it, a P loop on vertical speed, tilt compensated).
-* GUIDED without a target, and after an invalid one (partial rates, thrust ignored, bad quaternion:
-  ArduCopter's ``mode_guided.init(true)``), holds position (level position + altitude hold).
-* GUID_TIMEOUT without a target: level at the current yaw, climb rate 0 (altitude held) and the
+* GUIDED without a target, and after an invalid one (partial rates, thrust ignored, bad quaternion, any
+  position target the node refuses: ArduCopter's ``mode_guided.init(true)``), holds position (level position +
+  altitude hold).
+* Position targets (GUIDED, armed and flying, as attitude targets; one replaces a takeoff under way): a target
+  with a position persists until replaced (no timeout, as ModeGuided::pos_control_run); one with a velocity,
+  acceleration or yaw rate is subject to GUID_TIMEOUT (the parameter attitude targets use): then its velocity
+  and acceleration are zeroed and a yaw rate becomes a yaw hold (ModeGuided::velaccel_control_run and
+  posvelaccel_control_run) — one with a position flies on to it, for good; one without brakes to a stop and
+  holds there (the brake of the zero-velocity target).  Said in the plant's log only (a :class:`Quiet` message).
+* GUID_TIMEOUT after an attitude target: level at the current yaw, climb rate 0 (altitude held) and the
   horizontal speed left alone, as ModeGuided::angle_control_run; it stays GUIDED and armed and says
   nothing (measured on ArduCopter V4.8.0-dev, peers.md: the plant writes it to its log only, a
   :class:`Quiet` message); the next target resumes.
@@ -63,10 +90,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from mavlink_msgs.attitude import attitude_error_rates, euler_to_quat, quat_normalize
+from mavlink_msgs.attitude import attitude_error_rates, euler_to_quat, quat_normalize, rotmat_to_quat, wrap_pi
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.messages import AttitudeTarget
+from mavlink_msgs.position_target import (AX_IGNORE, AY_IGNORE, BODY_FRAMES, GLOBAL_FRAMES, GLOBAL_RELATIVE_ALT_INT,
+                                          LOCAL_FRAMES, MAX_DISTANCE, VX_IGNORE, VY_IGNORE, X_IGNORE, Y_IGNORE,
+                                          Z_IGNORE, GlobalOrigin, LocalReference, PositionTarget, global_to_local,
+                                          resolve)
 
+from . import geo
 from .params import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST, Params, defaults
 
 HOLD_VZ_GAIN = 2.0       # 1/s: vertical-speed damping of the hover hold
@@ -82,6 +114,19 @@ OFFBOARD_MAX_GAP = 0.5   # s: PX4 wants a setpoint stream faster than 2 Hz
 BRAKE_GAIN = 4.0         # 1/s: braking lean demand per m/s (≈ ½ the attitude loop's bandwidth)
 BRAKE_CAPTURE_V = 0.05   # m/s: below this horizontal speed the brake captures its hold point
 ARDUCOPTER_STABILIZE = 0
+# PX4 v1.14 multicopter position controller defaults (mc_pos_control_params.c).  MPC_Z_VEL_MAX_UP / _DN are in
+# the plant's parameter table and read from it (ArduCopter: WPNAV_SPEED_UP / _DN); the rest are fixed here.
+MPC_XY_P = 0.95          # 1/s: horizontal position error -> velocity
+MPC_Z_P = 1.0            # 1/s: vertical position error -> velocity
+MPC_XY_VEL_P_ACC = 1.8   # 1/s: horizontal velocity error -> acceleration
+MPC_Z_VEL_P_ACC = 4.0    # 1/s: vertical velocity error -> acceleration
+MPC_XY_VEL_I_ACC = 0.4   # 1/s²: its integral, horizontal
+MPC_Z_VEL_I_ACC = 2.0    # 1/s²: its integral, vertical
+MPC_XY_VEL_MAX = 12.0    # m/s
+MPC_TILTMAX_AIR = math.radians(45.0)
+YAW_LEASH = math.radians(45.0)   # a yaw-rate target's moving yaw never runs further than this from the vehicle's
+# The plant's own origin, as it publishes it (GPS_GLOBAL_ORIGIN and HOME_POSITION: plant/geo.py's home).
+ORIGIN = GlobalOrigin(geo.HOME_LAT_E7, geo.HOME_LON_E7, geo.HOME_ALT)
 READY_TEXT = "ArduPilot Ready"
 NOT_READY_TEXT = "PreArm: System not initialised"
 
@@ -154,6 +199,143 @@ def rate_loop(rates_cmd, rates, inertia, gain) -> tuple[float, float, float]:
             iz * gain[2] * (rates_cmd[2] - r) + (iy - ix) * p * q)
 
 
+@dataclass(frozen=True, slots=True)
+class PositionGains:
+    """The position controller's gains and limits (PX4's defaults; the vertical limits from the parameter table)."""
+    xy_p: float = MPC_XY_P
+    z_p: float = MPC_Z_P
+    xy_vel_p: float = MPC_XY_VEL_P_ACC
+    z_vel_p: float = MPC_Z_VEL_P_ACC
+    xy_vel_i: float = MPC_XY_VEL_I_ACC
+    z_vel_i: float = MPC_Z_VEL_I_ACC
+    xy_vel_max: float = MPC_XY_VEL_MAX
+    z_vel_max_up: float = 3.0            # MPC_Z_VEL_MAX_UP
+    z_vel_max_dn: float = 1.5            # MPC_Z_VEL_MAX_DN
+    tilt_max: float = MPC_TILTMAX_AIR
+
+
+@dataclass(frozen=True, slots=True)
+class PositionOutput:
+    """What :func:`position_control` asks of the attitude loop, and what it decided on the way."""
+    thrust: float                               # N, collective
+    q: tuple[float, float, float, float]        # attitude target (body to NED)
+    rates_ff: tuple[float, float, float]        # body-rate feed-forward (the yaw rate, in body axes)
+    vel_sp: tuple[float | None, float | None, float | None]   # NED velocity setpoint (None: acceleration only)
+    acc_sp: tuple[float, float, float]          # NED acceleration the thrust gives (after the tilt limit)
+    vel_int: tuple[float, float, float]         # the velocity integrator after this step
+    tilt_limited: bool
+
+
+def constrain_xy(v0, v1, vmax: float) -> tuple[float, float]:
+    """PX4 ControlMath::constrainXY: v0 + v1 limited in norm to vmax, the position part v0 kept first."""
+    sx, sy = v0[0] + v1[0], v0[1] + v1[1]
+    if math.hypot(sx, sy) <= vmax:
+        return sx, sy
+    n0 = math.hypot(v0[0], v0[1])
+    if n0 >= vmax:
+        return v0[0] * vmax / n0, v0[1] * vmax / n0
+    # v0 + k·v1 with |v0 + k·v1| = vmax, 0 <= k < 1: a k² + b k + c = 0 with c < 0 (one positive root).
+    a = v1[0] * v1[0] + v1[1] * v1[1]
+    b = 2.0 * (v0[0] * v1[0] + v0[1] * v1[1])
+    c = n0 * n0 - vmax * vmax
+    k = (-b + math.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
+    return v0[0] + k * v1[0], v0[1] + k * v1[1]
+
+
+def position_control(ref: LocalReference, s, yaw_sp: float, yaw_rate_ff: float, vel_int, dt: float,
+                     mass: float, gravity: float, thrust_max: float,
+                     gains: PositionGains = PositionGains()) -> PositionOutput:
+    """PX4's multicopter position controller (PositionControl.cpp, v1.14) for one step, state s (NED, FRD).
+
+    Per axis: position P → velocity setpoint, plus the reference's velocity as feed-forward (an axis with a
+    velocity and no position takes the velocity); horizontal speed limited to ``xy_vel_max`` (the position part
+    first, ControlMath::constrainXY), vertical to ``z_vel_max_up`` / ``_dn``; velocity PI → acceleration, plus
+    the reference's acceleration as feed-forward (an axis with neither position nor velocity takes only the
+    acceleration).  Every axis of ``ref`` must give one of the three.  The specific force it needs sets the
+    body z axis, its tilt limited to ``tilt_max`` (ControlMath::limitTilt); the collective thrust keeps the
+    vertical acceleration (thrust_z / cos tilt) and, at ``thrust_max``, the vertical part has priority over the
+    horizontal.  The attitude is that body z at ``yaw_sp`` (ControlMath::bodyzToAttitude); ``yaw_rate_ff``
+    (world z, rad/s) is turned into body rates.  The integrator (``vel_int``, m/s²) integrates over ``dt``, not
+    horizontally while the tilt is limited nor vertically into a thrust saturation, and stays within ±g."""
+    pos, vel = (s[0], s[1], s[2]), (s[3], s[4], s[5])
+    kp = (gains.xy_p, gains.xy_p, gains.z_p)
+    kv = (gains.xy_vel_p, gains.xy_vel_p, gains.z_vel_p)
+    ki = (gains.xy_vel_i, gains.xy_vel_i, gains.z_vel_i)
+    vp, ff, has_v = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [False, False, False]
+    for i in range(3):
+        p, v = ref.pos[i], ref.vel[i]
+        if p is not None:
+            vp[i] = kp[i] * (p - pos[i])
+            has_v[i] = True
+        if v is not None:
+            ff[i] = v
+            has_v[i] = True
+    vx, vy = constrain_xy((vp[0], vp[1]), (ff[0], ff[1]), gains.xy_vel_max)
+    vsp = (vx, vy, clamp(vp[2] + ff[2], -gains.z_vel_max_up, gains.z_vel_max_dn))
+    acc = [0.0, 0.0, 0.0]
+    for i in range(3):
+        a = ref.acc[i]
+        acc[i] = 0.0 if a is None else a
+        if has_v[i]:
+            acc[i] += kv[i] * (vsp[i] - vel[i]) + vel_int[i]
+    # Body z (FRD down) in NED points against the specific force the acceleration needs: (−ax, −ay, g − az).
+    bx, by, bz = -acc[0], -acc[1], gravity - acc[2]
+    n = math.sqrt(bx * bx + by * by + bz * bz)
+    if n < 1e-9:
+        bx, by, bz = 0.0, 0.0, 1.0
+    else:
+        bx, by, bz = bx / n, by / n, bz / n
+    limited = bz < math.cos(gains.tilt_max)
+    if limited:
+        h = math.hypot(bx, by)
+        dx, dy = (bx / h, by / h) if h > 1e-9 else (1.0, 0.0)
+        st = math.sin(gains.tilt_max)
+        bx, by, bz = st * dx, st * dy, math.cos(gains.tilt_max)
+    fz = mass * (gravity - acc[2])              # the upward thrust the vertical acceleration needs
+    F = max(0.0, fz / bz)
+    saturated = F > thrust_max
+    if saturated:
+        # Vertical first (PX4's _velocityControl), the horizontal gets what is left of thrust_max.
+        tz = min(fz, thrust_max)
+        th = F * math.hypot(bx, by)
+        th_max = math.sqrt(max(0.0, thrust_max * thrust_max - tz * tz))
+        h = math.hypot(bx, by)
+        if th > th_max:
+            th = th_max
+        dx, dy = (bx / h, by / h) if h > 1e-9 else (0.0, 0.0)
+        F = math.hypot(th, tz)
+        if F > 1e-9:
+            bx, by, bz = dx * th / F, dy * th / F, tz / F
+        else:
+            bx, by, bz = 0.0, 0.0, 1.0
+    # The acceleration the thrust gives (for the integrator's anti-windup and for tests).
+    got = (-F * bx / mass, -F * by / mass, gravity - F * bz / mass)
+    new_int = list(vel_int)
+    if dt > 0.0:
+        for i in range(3):
+            if not has_v[i]:
+                continue
+            e = vsp[i] - vel[i]
+            if i < 2 and (limited or saturated):
+                continue
+            if i == 2 and ((saturated and e < 0.0) or (F <= 0.0 and e > 0.0)):
+                continue
+            new_int[i] = clamp(new_int[i] + ki[i] * e * dt, -gravity, gravity)
+    # ControlMath::bodyzToAttitude: body x is the yaw's direction made orthogonal to body z.
+    cy, sy = math.cos(yaw_sp), math.sin(yaw_sp)
+    xx, xy_, xz = cy * bz, sy * bz, -sy * by - cy * bx        # (−sin ψ, cos ψ, 0) × body z
+    nx = math.sqrt(xx * xx + xy_ * xy_ + xz * xz)
+    xx, xy_, xz = xx / nx, xy_ / nx, xz / nx
+    yx, yy, yz = by * xz - bz * xy_, bz * xx - bx * xz, bx * xy_ - by * xx   # body y = body z × body x
+    q_t = rotmat_to_quat(((xx, yx, bx), (xy_, yy, by), (xz, yz, bz)))
+    # The yaw rate about world z in body axes (R^T e3, the current attitude), as PX4's yawspeed feed-forward.
+    w, x, y, z = s[6], s[7], s[8], s[9]
+    r2 = (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
+    rates_ff = (yaw_rate_ff * r2[0], yaw_rate_ff * r2[1], yaw_rate_ff * r2[2])
+    return PositionOutput(F, q_t, rates_ff, tuple(vsp[i] if has_v[i] else None for i in range(3)), got,
+                          tuple(new_int), limited)
+
+
 def level_quat(yaw: float) -> tuple[float, float, float, float]:
     return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
 
@@ -202,6 +384,20 @@ class Autopilot:
         self._z_ref: float | None = None      # moving altitude target ("climb", timeout hold); None: capture
         self._pos_ref: list | None = None     # position-hold target (x, y, z); None: capture
         self.stopping = False                 # the newest setpoint is a zero-velocity target: brake and hold
+        # Position targets (SET_POSITION_TARGET_*): the newest one, resolved to LOCAL_NED at its arrival with the
+        # axes it leaves to the plant filled in (held: see accept_position_target), and the yaw it flies.
+        self.target: LocalReference | None = None
+        self.target_kind = ""                 # "position", "velocity", "acceleration" or "yaw" (PositionTarget.kind)
+        self._held = (False, False, False)    # axes the target gave nothing for: held where they were
+        self._target_expires = False          # ArduCopter: it has a velocity, acceleration or yaw rate (GUID_TIMEOUT)
+        self._yaw_sp = 0.0                    # the yaw flown: the target's, a held one, or one moving at its yaw rate
+        self._yaw_rate = 0.0                  # rad/s: the target's yaw rate (feed-forward; moves _yaw_sp if moving)
+        self._yaw_moving = False
+        self._yaw_held = False                # the yaw is the plant's (the target gave none)
+        self._vel_int = (0.0, 0.0, 0.0)       # the position controller's velocity integrator (m/s²)
+        self._pc_stale = True                 # the controller's output must be computed before it is flown
+        self._pc_thrust = 0.0                 # N: the position controller's collective thrust
+        self.pc_output: PositionOutput | None = None   # its last step (for inspection)
         self._last_t: float | None = None
         self._refresh()
 
@@ -221,10 +417,16 @@ class Autopilot:
         """Choose the control law once per change of inputs (they change only between ticks), so
         that :meth:`demand`, called every physics step, does no bookkeeping."""
         self._fixed_thrust = not self.ardupilot or self._thrust_mode == "newtons"   # F = thrust_n, no call
+        was = getattr(self, "_law", None)
         if not self.armed:
             self._law = "off"
         elif self.stopping and self.offboard and not self.timed_out:
             self._law = "brake"        # a zero-velocity target: brake to a stop, hold where it stopped
+        elif self.tracking:
+            self._law = "position"     # a position target: the position controller feeds the attitude loop
+            self._pc_stale = True      # computed at the next physics step, with the state then
+            if was != "position":
+                self._vel_int = (0.0, 0.0, 0.0)
         elif self.following:
             sp = self.setpoint
             self._law = "attitude" if sp.attitude_valid else "rates"
@@ -267,7 +469,7 @@ class Autopilot:
         if not want:
             self.hold_yaw, self.failsafe, self._touchdown = None, None, None
             if self.ardupilot:
-                self.flying, self.takeoff_z, self.setpoint = False, None, None
+                self.flying, self.takeoff_z, self.setpoint, self.target = False, None, None, None
             self.stopping = False
         self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
@@ -284,14 +486,15 @@ class Autopilot:
                         f"< {self.offboard_warmup:g} s")
         if self.ardupilot and custom_mode != self.custom_mode:
             # Entering (or leaving) GUIDED starts from a position hold: old targets are void.
-            self.setpoint, self.timed_out, self.takeoff_z = None, False, None
+            self.setpoint, self.timed_out, self.takeoff_z, self.target = None, False, None, None
             self._pos_ref, self.hold_yaw = None, None
         if self.failsafe is not None:
             # PX4: a mode switch during a failsafe is the user taking over; it ends the failsafe.
             self.failsafe, self.timed_out, self._touchdown = None, False, None
             self._recapture()
-        if custom_mode != self.custom_mode:
-            self.stopping = False                # a mode change voids a velocity target too
+        if custom_mode != self.custom_mode and (self.ardupilot or not self.dialect.is_offboard(custom_mode)):
+            # A mode change voids a velocity target too (PX4: one that came before OFFBOARD is flown in it).
+            self.stopping = False
         self.custom_mode = custom_mode
         self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, None
@@ -307,14 +510,15 @@ class Autopilot:
         if not (math.isfinite(altitude) and altitude > 0.0):
             return mavlink.MAV_RESULT_FAILED, f"takeoff refused: altitude {altitude!r} m is not above home"
         self.takeoff_z = -altitude            # home is the NED origin, on the ground plane
-        self.setpoint, self.timed_out = None, False
+        self.setpoint, self.timed_out, self.target = None, False, None
         self._pos_ref, self.hold_yaw = None, None
         self._refresh()
         return mavlink.MAV_RESULT_ACCEPTED, f"takeoff to {altitude:g} m"
 
     # -- setpoints ---------------------------------------------------------------------------
     def refuses_setpoint(self, on_ground: bool) -> str | None:
-        """ArduCopter: why an attitude target is ignored now (not GUIDED, disarmed, not flying), or None."""
+        """ArduCopter: why a target (attitude or position) is ignored now (not GUIDED, disarmed, not flying), or
+        None."""
         if not self.ardupilot:
             return None
         if not self.offboard:
@@ -328,7 +532,7 @@ class Autopilot:
     def reset_to_hold(self) -> None:
         """ArduCopter ``mode_guided.init(true)`` after an unusable target: position hold."""
         if self.ardupilot and self.offboard:
-            self.setpoint, self.timed_out, self.takeoff_z = None, False, None
+            self.setpoint, self.timed_out, self.takeoff_z, self.target = None, False, None, None
             self._pos_ref, self.hold_yaw = None, None
             self._refresh()
 
@@ -342,15 +546,25 @@ class Autopilot:
         PX4 in OFFBOARD and ArduCopter in GUIDED take it as a velocity setpoint of zero: their position
         controllers brake to a stop (the brake of the failsafes here, which then holds the point it stopped at;
         ArduCopter holds the zero velocity, PX4 too).  It is a setpoint like any other for the offboard timeout;
-        ArduCopter's GUID_TIMEOUT on a velocity target stops the vehicle, which it is doing already."""
+        ArduCopter's GUID_TIMEOUT on a velocity target stops the vehicle, which it is doing already.  PX4 takes it
+        in any mode, as every setpoint: it counts for entering OFFBOARD, and is flown there."""
+        if not self.ardupilot and not (self.armed and self.offboard):
+            if t - self.setpoint_time > OFFBOARD_MAX_GAP:
+                self.stream_start = t
+            self.stopping, self.setpoint_time, self.target = True, t, None
+            self._refresh()
+            return None, None
         if not (self.armed and self.offboard):
             return "not armed in the offboard mode", None
         if self.ardupilot and not self.flying:
             return "not flying (ArduCopter takes targets only in flight)", None
         if not self.stopping:
             self._recapture()                    # the brake holds where it ends
+        if t - self.setpoint_time > OFFBOARD_MAX_GAP:
+            self.stream_start = t
         self.stopping = True
         self.setpoint_time = t
+        self.target = None
         resumed, self.timed_out = self.timed_out, False
         was, self.failsafe = self.failsafe, None
         self._refresh()
@@ -365,6 +579,9 @@ class Autopilot:
             self._recapture()
         if t - self.setpoint_time > OFFBOARD_MAX_GAP:
             self.stream_start = t
+        if self.target is not None:
+            self.target = None
+            self._recapture()                    # climb mode's altitude target and the holds start anew
         self.setpoint = sp
         self.setpoint_time = t
         if self.ardupilot:
@@ -385,6 +602,149 @@ class Autopilot:
         self._refresh()
         return ("setpoints resumed: following SET_ATTITUDE_TARGET"
                 + (f" (OFFBOARD again, {was[0]} failsafe cleared)" if was else ""))
+
+    # -- position targets (SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT) -----------------------
+    def position_target_problem(self, target: PositionTarget, global_msg: bool) -> str | None:
+        """Why a position target cannot be flown (the node rejects it with this reason), or None.
+
+        ``global_msg``: it came as SET_POSITION_TARGET_GLOBAL_INT (else _LOCAL_NED).  Beyond
+        :meth:`PositionTarget.validate`: the frame must be one of the message's kind (a local message in a global
+        frame would read metres as degE7), a body frame needs its horizontal pair together (the heading mixes x and
+        y: with one ignored, neither NED axis is known, as PX4 sees it), and a global point must lie within
+        MAX_DISTANCE of the origin."""
+        if target.frame in LOCAL_FRAMES + GLOBAL_FRAMES and target.is_global != global_msg:
+            need = "GLOBAL_INT or GLOBAL_RELATIVE_ALT_INT" if global_msg else "a local or body frame"
+            return (f"coordinate_frame {target.frame} in "
+                    f"SET_POSITION_TARGET_{'GLOBAL_INT' if global_msg else 'LOCAL_NED'}: it takes {need}")
+        why = target.validate(global_ok=True)        # the plant always knows its origin: it is the vehicle
+        if why is not None:
+            return why
+        if target.frame in BODY_FRAMES:
+            for bx, by, what in ((X_IGNORE, Y_IGNORE, "x, y"), (VX_IGNORE, VY_IGNORE, "vx, vy"),
+                                 (AX_IGNORE, AY_IGNORE, "afx, afy")):
+                if target.given(bx) != target.given(by):
+                    return (f"type_mask {target.type_mask}: a body frame needs {what} both given or both "
+                            f"ignored (the heading mixes them)")
+        if target.is_global:
+            ned = global_to_local(int(target.pos[0]), int(target.pos[1]), target.pos[2], ORIGIN,
+                                  target.frame == GLOBAL_RELATIVE_ALT_INT, geo.HOME_ALT)
+            for i, name in enumerate(("north", "east", "down")):
+                if target.given((X_IGNORE, Y_IGNORE, Z_IGNORE)[i]) and abs(ned[i]) > MAX_DISTANCE:
+                    return f"the global point is {ned[i]:.0f} m {name} of the origin, beyond {MAX_DISTANCE:g} m"
+        return None
+
+    @property
+    def tracking(self) -> bool:
+        """True while a position target drives the vehicle (the position controller)."""
+        return self.armed and self.offboard and self.target is not None and not self.timed_out
+
+    def accept_position_target(self, target: PositionTarget, t: float, s) -> str | None:
+        """Store a valid position target (:meth:`position_target_problem` None) that arrived at sim time t with
+        the vehicle in the TRUE state s; a message if control resumes.
+
+        It is resolved once, now (plant/geo's origin for a global target; a relative frame from s's position and
+        yaw).  An axis it gives neither position, velocity nor acceleration for is held where the vehicle is
+        (PX4 calls such a setpoint invalid and brakes; ArduCopter ignores the whole group) — where the previous
+        target held it, if that one did too, so a stream of such targets does not creep.  The yaw: the target's
+        (with its yaw rate as feed-forward); a yaw rate alone moves the yaw flown at that rate (leashed to
+        YAW_LEASH from the vehicle's), from where the previous one had it if that moved too; neither: the yaw is
+        held (at the previous held or moving yaw, else the vehicle's)."""
+        pos_now, yaw_now = (s[0], s[1], s[2]), yaw_of((s[6], s[7], s[8], s[9]))
+        ref = resolve(target, pos_now, yaw_now, ORIGIN, geo.HOME_ALT)
+        # A stream goes on from the previous target (not one from before a timeout or a gap).
+        prev = self.target if self.target is not None and not self.timed_out and self._fresh(t) else None
+        prev_held = self._held
+        pos, held = list(ref.pos), [False, False, False]
+        for i in range(3):
+            if ref.pos[i] is None and ref.vel[i] is None and ref.acc[i] is None:
+                held[i] = True
+                pos[i] = prev.pos[i] if prev is not None and prev_held[i] else pos_now[i]
+        if ref.yaw is not None:
+            yaw_sp, moving, yaw_held = ref.yaw, False, False
+        else:
+            yaw_sp = self._yaw_sp if prev is not None and (self._yaw_moving or self._yaw_held) else yaw_now
+            moving, yaw_held = ref.yaw_rate is not None, ref.yaw_rate is None
+        self._yaw_sp, self._yaw_moving, self._yaw_held = yaw_sp, moving, yaw_held
+        self._yaw_rate = 0.0 if ref.yaw_rate is None else ref.yaw_rate
+        self.target = LocalReference(tuple(pos), ref.vel, ref.acc, ref.yaw, ref.yaw_rate)
+        self._held = tuple(held)
+        self.target_kind = target.kind()
+        self._target_expires = self.ardupilot and (any(v is not None for v in ref.vel + ref.acc)
+                                                   or ref.yaw_rate is not None)
+        if self.stopping:
+            self.stopping = False
+        if t - self.setpoint_time > OFFBOARD_MAX_GAP:
+            self.stream_start = t
+        self.setpoint_time = t
+        self._recapture()                     # the holds (and climb mode's altitude target) start anew afterwards
+        self.setpoint = None                  # the newest setpoint is this one
+        self.takeoff_z = None                 # ArduCopter: a guided target replaces the takeoff
+        resumed, self.timed_out = self.timed_out, False
+        text = None
+        if resumed:
+            text = f"setpoints resumed: following a {self.target_kind} target"
+            if self.ardupilot:
+                text = Quiet(text)
+            else:
+                was = self.failsafe
+                self.failsafe, self._touchdown, self._pos_ref, self._z_ref = None, None, None, None
+                text += f" (OFFBOARD again, {was[0]} failsafe cleared)" if was else ""
+        self._refresh()
+        if self._law == "position":
+            self._position_step(s, 0.0)       # flown from the arrival on (the state then: the same step's)
+        return text
+
+    def _guided_target_timeout(self) -> str:
+        """ArduCopter GUID_TIMEOUT on a target with a velocity, acceleration or yaw rate (ModeGuided's
+        velaccel/posvelaccel_control_run): velocity and acceleration zeroed, a yaw rate becomes a yaw hold.  A
+        target without a position stops (the brake, as a zero-velocity target); one with a position flies on to
+        it, now for good (position targets do not time out)."""
+        r, held = self.target, self._held
+        given = [r.pos[i] is not None and not held[i] for i in range(3)]
+        timeout = self.setpoint_timeout
+        if self._yaw_moving:
+            self._yaw_moving, self._yaw_held = False, True
+        self._yaw_rate = 0.0
+        if not any(given):
+            self.target, self.stopping = None, True
+            self._recapture()
+            self._refresh()
+            return Quiet(f"GUID_TIMEOUT ({timeout:g} s) on a {self.target_kind} target: braking to a stop")
+        self.target = LocalReference(r.pos, tuple(None if r.pos[i] is not None else 0.0 for i in range(3)),
+                                     (None, None, None), r.yaw, None)
+        self._target_expires = False
+        self._refresh()
+        return Quiet(f"GUID_TIMEOUT ({timeout:g} s) on a {self.target_kind} target: velocity zeroed, "
+                     f"flying on to its position")
+
+    def _may_time_out(self) -> bool:
+        """Is the newest setpoint one the setpoint timeout applies to?  PX4: every kind (COM_OF_LOSS_T).
+        ArduCopter (GUID_TIMEOUT): attitude targets and targets with a velocity, acceleration or yaw rate; not a
+        zero-velocity target (its timeout stops: it is stopping) nor a position target."""
+        if self.stopping:
+            return not self.ardupilot
+        if self.target is not None:
+            return not self.ardupilot or self._target_expires
+        return self.setpoint is not None
+
+    def _position_step(self, s, dt: float) -> None:
+        """The position controller now (state s; its integrator over dt), for the attitude loop to fly."""
+        up, dn = self._climb_limits()
+        out = position_control(self.target, s, self._yaw_sp, self._yaw_rate, self._vel_int, dt, self.mass,
+                               self.gravity, self.thrust_max, PositionGains(z_vel_max_up=up, z_vel_max_dn=dn))
+        self._pc_thrust, self._q_target, self._rates_cmd, self._vel_int = out.thrust, out.q, out.rates_ff, out.vel_int
+        self._pc_stale = False
+        self.pc_output = out
+
+    def _track(self, s, dt: float) -> None:
+        """Once per telemetry tick while a position target is flown: move a yaw-rate target's yaw, run the
+        position controller (PX4 runs it on each local position estimate; the attitude loop at physics rate)."""
+        if self._law != "position" or s is None:
+            return
+        if self._yaw_moving:
+            yaw = yaw_of((s[6], s[7], s[8], s[9]))
+            self._yaw_sp = yaw + clamp(wrap_pi(self._yaw_sp + self._yaw_rate * dt - yaw), -YAW_LEASH, YAW_LEASH)
+        self._position_step(s, dt)
 
     def _ardupilot_thrust(self, sp: AttitudeTarget) -> None:
         """GCS_MAVLINK_Copter SET_ATTITUDE_TARGET: throttle (GUID_OPTIONS bit 3) or a climb rate."""
@@ -424,24 +784,16 @@ class Autopilot:
             self.ready = True
             self.set_mode(ARDUCOPTER_STABILIZE, t)
             return READY_TEXT
-        if (self.armed and self.offboard and (self.setpoint is not None or self.stopping) and not self.timed_out
-                and not (self.stopping and self.ardupilot)   # a velocity target's timeout stops: it is stopping
+        if (self.armed and self.offboard and not self.timed_out and self._may_time_out()
                 and not self._fresh(t)):
-            self.stopping = False
-            self.timed_out = True
-            self.hold_yaw = None
-            self._z_ref = None
-            self._pos_ref = None
-            if self.ardupilot:
-                msg = Quiet(f"GUID_TIMEOUT ({self.setpoint_timeout:g} s): level, holding altitude, not position")
+            if self.ardupilot and self.target is not None:
+                msg = self._guided_target_timeout()
             else:
-                n = self.params["COM_OBL_RC_ACT"]
-                self.failsafe = offboard_loss_action(n)
-                msg = (f"Failsafe activated: setpoint timeout ({self.setpoint_timeout:g} s, COM_OF_LOSS_T): "
-                       f"{self.failsafe[0]} (COM_OBL_RC_ACT {n:g}){self.failsafe[3]}")
-            self._refresh()
+                msg = self._timeout()
         if not self.ardupilot:
-            return msg or self._land_update(t, s)
+            msg = msg or self._land_update(t, s)
+            self._track(s, dt)
+            return msg
         if s is None:
             return msg
         on_ground = s[2] >= 0.0
@@ -457,11 +809,30 @@ class Autopilot:
         elif self.flying and on_ground and self.armed:
             self.flying = False               # landed: the next flight needs NAV_TAKEOFF
             self.setpoint, self.timed_out, self._pos_ref, self.stopping = None, False, None, False
+            self.target = None
             self._refresh()
             msg = "landed: attitude targets need MAV_CMD_NAV_TAKEOFF again"
         if self._z_ref is not None and self._law in ("rates", "attitude", "levelclimb"):
             vz = self._climb_vz if (self._law != "levelclimb" and self._thrust_mode == "climb") else 0.0
             self._z_ref = clamp(self._z_ref + vz * dt, s[2] - ALT_LEASH, s[2] + ALT_LEASH)
+        self._track(s, dt)
+        return msg
+
+    def _timeout(self) -> str:
+        """The setpoint timeout: PX4's offboard-loss failsafe, ArduCopter's GUID_TIMEOUT of an attitude target."""
+        self.stopping = False
+        self.timed_out = True
+        self.hold_yaw = None
+        self._z_ref = None
+        self._pos_ref = None
+        if self.ardupilot:
+            msg = Quiet(f"GUID_TIMEOUT ({self.setpoint_timeout:g} s): level, holding altitude, not position")
+        else:
+            n = self.params["COM_OBL_RC_ACT"]
+            self.failsafe = offboard_loss_action(n)
+            msg = (f"Failsafe activated: setpoint timeout ({self.setpoint_timeout:g} s, COM_OF_LOSS_T): "
+                   f"{self.failsafe[0]} (COM_OBL_RC_ACT {n:g}){self.failsafe[3]}")
+        self._refresh()
         return msg
 
     def _land_update(self, t: float, s) -> str | None:
@@ -552,11 +923,16 @@ class Autopilot:
             F = self.thrust_n if self._fixed_thrust else self._thrust(s)
             return F, rate_loop(self._rates_cmd, rates, self.inertia, self.rate_gain)
         quat = (s[6], s[7], s[8], s[9])
-        if law == "attitude":
+        if law == "attitude" or law == "position":
+            if law == "position":
+                if self._pc_stale:
+                    self._position_step(s, 0.0)
+                F = self._pc_thrust
+            else:
+                F = self.thrust_n if self._fixed_thrust else self._thrust(s)
             att = attitude_error_rates(quat, self._q_target, self.attitude_gain)
-            ff = self._rates_cmd                                          # valid rates: feed-forward
+            ff = self._rates_cmd                                          # valid rates / the yaw rate: feed-forward
             cmd = (att[0] + ff[0], att[1] + ff[1], att[2] + ff[2])
-            F = self.thrust_n if self._fixed_thrust else self._thrust(s)
             return F, rate_loop(cmd, rates, self.inertia, self.rate_gain)
         if self.hold_yaw is None:
             self.hold_yaw = yaw_of(quat)

@@ -6,7 +6,9 @@ holds the truth equal.
 The compiled path applies (decided per call, since the autopilot's law only changes between ticks) when the
 autopilot is the stock :class:`plant.autopilot.Autopilot` and the actuator a stock ideal or rotor model, and its
 law (``Autopilot._law``) is one of: ``rates`` or ``attitude`` with a fixed thrust (the offboard setpoints: what the
-companion sends; always on PX4, ArduCopter's "newtons" thrust), ``off`` (disarmed) or ``hold`` (the level hover
+companion sends; always on PX4, ArduCopter's "newtons" thrust), ``position`` (a position target: the position
+controller runs in Python once per tick and the compiled attitude step flies its attitude and thrust over the tick;
+its first step after a change runs in Python, which computes them), ``off`` (disarmed) or ``hold`` (the level hover
 hold, whose yaw capture at its first step is written back).  Everything else — PX4's brake and land failsafes,
 ArduCopter's levelclimb, poshold and its boost and climb thrust — runs the Python step.  The wind is drawn once
 per telemetry tick in Python and held over the tick, so its force is passed in: the draws stay Python's.
@@ -62,6 +64,10 @@ def run(nat, v, n: int, fext):
         if not ap._fixed_thrust:
             return None
         return nat.attitude(v.state, n, ap.thrust_n, ap._q_target, ap._rates_cmd, fext)
+    if law == "position":
+        if ap._pc_stale:
+            return None                      # the controller's output is computed by the Python step first
+        return nat.attitude(v.state, n, ap._pc_thrust, ap._q_target, ap._rates_cmd, fext)
     if law == "hold":
         s, F, tau, done, finite, ap.hold_yaw = nat.hold(v.state, n, ap.hold_yaw, fext)
         return s, F, tau, done, finite

@@ -6,22 +6,31 @@ component 1, /work/shared/peers.md) and sends everything to every link.
 Handled: COMMAND_LONG / COMMAND_INT — 400 arm/disarm, 176 DO_SET_MODE, 511 SET_MESSAGE_INTERVAL,
 512 REQUEST_MESSAGE, 520 REQUEST_AUTOPILOT_CAPABILITIES, and with the ArduPilot dialect 22
 NAV_TAKEOFF and 410 GET_HOME_POSITION; anything else is ACKed UNSUPPORTED — SET_MODE,
-SET_ATTITUDE_TARGET, PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET (plant/params.py; an
-unknown name gets no answer, as ArduPilot, and is counted).  The ArduPilot dialect also streams
-SIM_STATE (the TRUE state, as ArduPilot SITL does; lat/lon by plant/geo.py), HOME_POSITION and
+SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED and SET_POSITION_TARGET_GLOBAL_INT (plant/autopilot.py
+flies them; AUTOPILOT_VERSION advertises both), PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET
+(plant/params.py; an unknown name gets no answer, as ArduPilot, and is counted).  The ArduPilot dialect also
+streams SIM_STATE (the TRUE state, as ArduPilot SITL does; lat/lon by plant/geo.py), HOME_POSITION and
 GPS_GLOBAL_ORIGIN.  Messages addressed to another system or component are ignored and
 counted.  Bad input (garbage, CRC errors, truncated frames, unknown ids — counted by the link —,
 non-finite or out-of-range fields, invalid type_masks) never stops the plant: it is counted,
 rejected setpoints are never applied, and a rate-limited STATUSTEXT (and a stderr line) says so.
 
+Position targets: the zero-velocity one (messages.is_stop_target) goes to Autopilot.accept_stop as it arrives,
+as before.  Any other is checked by Autopilot.position_target_problem — refused with its reason like a bad
+attitude target (counted in rejected setpoints, "rejected setpoint: SET_POSITION_TARGET_... why"; with the
+ArduPilot dialect in GUIDED it also sets the position hold, as ArduCopter's ``mode_guided.init(true)``) — and
+applied like an attitude target (ignored the same way when ArduCopter would: not GUIDED, disarmed, not
+flying), resolved against the TRUE state at that moment (in real time the physics has been stepped to its
+arrival).
+
 Clock (design.md §5), timestamps always sim time:
 * real time: the sim follows the wall clock × ``speed``; inputs are polled between ticks and applied
   in arrival order (a setpoint before the DO_SET_MODE right behind it in the same read).  With
   ``start_on_setpoint`` (the default for a scenario's airborne start) the clock starts, as in
-  lockstep, with the first valid SET_ATTITUDE_TARGET: the scenario's initial state is where the
-  controller takes over.
-* lockstep: sim time starts with the first valid SET_ATTITUDE_TARGET.  After publishing tick k
-  (stamped t_k) the plant waits for a SET_ATTITUDE_TARGET with time_boot_ms ≥ t_k (the answer to
+  lockstep, with the first valid setpoint (SET_ATTITUDE_TARGET or a position target other than the
+  zero-velocity one): the scenario's initial state is where the controller takes over.
+* lockstep: sim time starts with the first valid setpoint.  After publishing tick k (stamped t_k) the
+  plant waits for a setpoint (attitude or position target) with time_boot_ms ≥ t_k (the answer to
   tick k) or ``lockstep_timeout`` wall seconds, applies the newest answer and steps to t_{k+1}.
   Setpoints stamped before t_k that arrive meanwhile are stale and dropped (determinism).  While
   waiting it re-sends tick k's telemetry every 0.2 s wall and a HEARTBEAT every 1 s wall, and keeps
@@ -41,6 +50,7 @@ from mavlink_msgs.link import Link, wait_any
 from mavlink_msgs.attitude import quat_to_euler
 from mavlink_msgs.messages import (AttitudeTarget, command_ack, heartbeat, is_stop_target, param_id, param_value,
                                    statustext)
+from mavlink_msgs.position_target import PositionTarget
 
 from . import geo
 from .autopilot import READY_TEXT, Quiet
@@ -84,13 +94,17 @@ REQUIRED_PARAMS = {400: 1, 176: 2, 511: 2, 512: 1, 520: 0}
 MAV_CMD_NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF               # 22
 MAV_CMD_GET_HOME_POSITION = mavlink.MAV_CMD_GET_HOME_POSITION   # 410
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
+POSITION_TARGETS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT")
+Setpoint = AttitudeTarget | PositionTarget
 
 
 @dataclass
 class Counters:
     """What the plant ignored, and why (reported by STATUSTEXT, stderr and SYS_STATUS)."""
-    rejected_setpoints: int = 0        # SET_ATTITUDE_TARGET that failed validate(): never applied
+    rejected_setpoints: int = 0        # attitude or position targets that failed validation: never applied
     ignored_setpoints: int = 0         # valid, but the autopilot does not take them now (ArduCopter: not flying)
     unknown_params: int = 0            # PARAM_* naming no parameter of ours (no answer, as ArduPilot)
     rejected_commands: int = 0         # COMMAND_* with non-finite or meaningless parameters
@@ -301,7 +315,7 @@ class Node:
         self.counters.foreign += 1
         return False
 
-    def poll(self, apply=None) -> list[AttitudeTarget]:
+    def poll(self, apply=None) -> list[Setpoint]:
         """Handle everything pending; return the valid setpoints addressed to us, oldest first.
 
         With ``apply`` (real time) each is applied as it comes, in order with the commands around it: a setpoint
@@ -318,7 +332,7 @@ class Node:
                         out.append(sp)
         return out
 
-    def receive(self, msg) -> AttitudeTarget | None:
+    def receive(self, msg) -> Setpoint | None:
         """One decoded message: handled, and the setpoint it carries if valid and addressed to us."""
         try:
             return self.handle(msg)
@@ -329,7 +343,7 @@ class Node:
                 traceback.print_exc(file=self.log)
             return None
 
-    def handle(self, msg) -> AttitudeTarget | None:
+    def handle(self, msg) -> Setpoint | None:
         t = msg.get_type()
         if t == "SET_ATTITUDE_TARGET":
             if not self._for_us(msg):
@@ -341,29 +355,31 @@ class Node:
                 why = f"type_mask {sp.type_mask}: thrust ignored (ArduCopter needs it)"
             if why is not None:
                 self.counters.rejected_setpoints += 1
-                if ap.ardupilot and ap.following and any(k in why for k in ("all three", "thrust ignored",
-                                                                            "quaternion")):
+                if ap.ardupilot and (ap.following or ap.tracking) and any(
+                        k in why for k in ("all three", "thrust ignored", "quaternion")):
                     # GCS_MAVLINK_Copter: mode_guided.init(true), i.e. a position hold.
                     ap.reset_to_hold()
                     why += "; GUIDED holds position"
                 self._reject("setpoint", why)
                 return None
             return sp
-        if t == "SET_POSITION_TARGET_LOCAL_NED":
+        if t in POSITION_TARGETS:
             if not self._for_us(msg):
                 return None
-            if not is_stop_target(msg):
-                self.counters.rejected_setpoints += 1
-                self._reject("setpoint", f"SET_POSITION_TARGET_LOCAL_NED frame {msg.coordinate_frame} type_mask "
-                             f"{msg.type_mask}: only a zero velocity (a brake to a stop) is emulated")
-                return None
-            why, said = self.v.autopilot.accept_stop(self.v.t)
+            if t == "SET_POSITION_TARGET_LOCAL_NED" and is_stop_target(msg):
+                return self._stop_target()
+            target = PositionTarget.from_msg(msg)
+            ap = self.v.autopilot
+            why = ap.position_target_problem(target, t == "SET_POSITION_TARGET_GLOBAL_INT")
             if why is not None:
-                self.counters.ignored_setpoints += 1
-                self._reject("setpoint", f"zero-velocity target: {why}", verb="ignored")
-            elif said:
-                self._announce(said)
-            return None
+                self.counters.rejected_setpoints += 1
+                if ap.ardupilot and ap.offboard:
+                    # GCS_MAVLINK_Copter: an unusable target in GUIDED is mode_guided.init(true), a position hold.
+                    ap.reset_to_hold()
+                    why += "; GUIDED holds position"
+                self._reject("setpoint", f"{t} {why}")
+                return None
+            return target
         if t in ("COMMAND_LONG", "COMMAND_INT"):
             if self._for_us(msg):
                 self._command(msg)
@@ -386,6 +402,16 @@ class Node:
             return None
         if t != "HEARTBEAT":
             self.counters.unhandled[t] = self.counters.unhandled.get(t, 0) + 1
+        return None
+
+    def _stop_target(self) -> None:
+        """A zero-velocity SET_POSITION_TARGET_LOCAL_NED (messages.is_stop_target): the brake, at once."""
+        why, said = self.v.autopilot.accept_stop(self.v.t)
+        if why is not None:
+            self.counters.ignored_setpoints += 1
+            self._reject("setpoint", f"zero-velocity target: {why}", verb="ignored")
+        elif said:
+            self._announce(said)
         return None
 
     def _param_value(self, name: str) -> None:
@@ -514,14 +540,19 @@ class Node:
             self._announce(msg)
         self.publish_tick()
 
-    def apply_setpoint(self, sp: AttitudeTarget) -> None:
+    def apply_setpoint(self, sp: Setpoint) -> None:
         why = self.v.autopilot.refuses_setpoint(self.v.on_ground)
         if why is not None:
-            # ArduCopter drops an attitude target it cannot use now, silently; we count it and say so.
+            # ArduCopter drops a target it cannot use now, silently; we count it and say so.
             self.counters.ignored_setpoints += 1
             self._reject("setpoint", why, verb="ignored")
             return
-        msg = self.v.autopilot.accept_setpoint(sp, self.v.t)
+        if isinstance(sp, PositionTarget):
+            # Resolved now, against the TRUE state (the plant is the vehicle): in real time the physics has been
+            # stepped to the arrival, in lockstep to the tick it answers.
+            msg = self.v.autopilot.accept_position_target(sp, self.v.t, self.v.state)
+        else:
+            msg = self.v.autopilot.accept_setpoint(sp, self.v.t)
         if msg:
             self._announce(msg)
 
@@ -607,7 +638,7 @@ class Node:
                 break
             self._tick()
 
-    def _wait_answer(self, first: bool) -> AttitudeTarget | None:
+    def _wait_answer(self, first: bool) -> Setpoint | None:
         """Lockstep: the newest setpoint stamped ≥ the current tick, or None after the timeout."""
         t_k = self.v.time_ms
         start = last_resend = last_hb = time.monotonic()

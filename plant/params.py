@@ -23,12 +23,13 @@ DOC = {
     "ATC_ANGLE_BOOST": "1: throttle-mode thrust is divided by cos(tilt) (AC_AttitudeControl angle boost)",
     "ATC_INPUT_TC": "informational (the rate loop is the profile's)",
     "GUID_OPTIONS": "bit 3 (8): SET_ATTITUDE_TARGET.thrust is throttle, else a climb-rate demand",
-    "GUID_TIMEOUT": "s without an attitude target before GUIDED levels and holds altitude",
+    "GUID_TIMEOUT": "s without an attitude target before GUIDED levels and holds altitude; a velocity target stops",
     "MOT_THST_EXPO": "informational (the profile's thrust-curve expo)",
     "MOT_THST_HOVER": "informational (the profile's hover thrust; ArduCopter learns it)",
     "SYSID_THISMAV": "informational (the plant is always system 1)",
-    "WPNAV_SPEED_DN": "cm/s: the climb-rate demand at thrust 0",
-    "WPNAV_SPEED_UP": "cm/s: the climb-rate demand at thrust 1, and the NAV_TAKEOFF climb rate",
+    "WPNAV_SPEED_DN": "cm/s: the climb-rate demand at thrust 0; the position targets' fastest descent",
+    "WPNAV_SPEED_UP": ("cm/s: the climb-rate demand at thrust 1, the NAV_TAKEOFF climb rate, the position targets' "
+                       "fastest climb"),
     # PX4
     "COM_DISARM_LAND": "s on the ground after a Land failsafe before disarming (< 0: never)",
     "COM_OBL_RC_ACT": "offboard-loss action: 0 Position, 1 Altitude, 4 Land, 5 Hold (2, 3, 6, 7: Hold, said so)",
@@ -36,8 +37,8 @@ DOC = {
     "MAV_SYS_ID": "informational (the plant is always system 1)",
     "MPC_LAND_SPEED": "m/s: descent rate of the Land failsafe",
     "MPC_THR_HOVER": "informational (the profile's hover thrust)",
-    "MPC_Z_VEL_MAX_DN": "m/s: fastest descent of the failsafes' altitude hold",
-    "MPC_Z_VEL_MAX_UP": "m/s: fastest climb of the failsafes' altitude hold",
+    "MPC_Z_VEL_MAX_DN": "m/s: fastest descent of the failsafes' altitude hold and of the position controller",
+    "MPC_Z_VEL_MAX_UP": "m/s: fastest climb of the failsafes' altitude hold and of the position controller",
     "SYS_AUTOSTART": "informational (1100: PX4's SIH quadcopter X airframe)",
 }
 

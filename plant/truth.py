@@ -2,7 +2,8 @@
 
 Columns (SI, world NED, body FRD): time, true state, the thrust and torques the actuators applied
 (after saturation) over the physics step that ended at ``t``, and the last SET_ATTITUDE_TARGET
-received (normalised thrust and body rates; ``nan`` before the first one).  Floats are written with
+received (normalised thrust and body rates; ``nan`` before the first one, and while a position target,
+the newest setpoint then, is flown).  Floats are written with
 ``repr`` — the shortest string that reads back to the same double — so two runs compare byte for byte.
 """
 from __future__ import annotations

@@ -249,7 +249,8 @@ def test_ready_delay_is_ardupilot_only_and_not_negative(tmp_path):
 def test_a_zero_velocity_target_brakes_to_a_stop_and_holds_there(tmp_path, client, dialect):
     """SET_POSITION_TARGET_LOCAL_NED with only a zero velocity valid (ArduCopter GUIDED's velocity target, MAVSDK's
     set_velocity_ned(0, 0, 0)): the position controller brakes to a stop and holds there, with the altitude, until
-    the next attitude target; a target with a velocity other than zero is refused (not emulated).  ArduCopter's
+    the next attitude target; a target it cannot fly (FORCE_SET) is refused (other velocity targets are flown by the
+    position controller: tests/test_plant_setpoints.py).  ArduCopter's
     GUID_TIMEOUT without it lets the vehicle coast (the test above): this is what the companion sends it when it
     cannot fly its law."""
     truth = tmp_path / "truth.csv"
@@ -260,9 +261,9 @@ def test_a_zero_velocity_target_brakes_to_a_stop_and_holds_there(tmp_path, clien
         assert client.heartbeat() is not None, plant.stderr()
         stream(client, 0.5, thrust=PAPER_HOVER if dialect == "px4" else 0.5)
         t_stop = sim_ms(client) / 1000.0
-        client.conn.mav.set_position_target_local_ned_send(0, 1, 1, apm.MAV_FRAME_LOCAL_NED, 0b110111000111,
+        client.conn.mav.set_position_target_local_ned_send(0, 1, 1, apm.MAV_FRAME_LOCAL_NED, 0b110111000111 | 512,
                                                            0, 0, 0, 0.5, 0, 0, 0, 0, 0, 0, 0)
-        assert said(client, "only a zero velocity", 1.0) is not None      # a moving target: refused
+        assert said(client, "FORCE_SET", 1.0) is not None                 # a force target: refused
         end = time.monotonic() + 4.0 / 4
         while time.monotonic() < end:                                      # 4 s sim of stop targets at 25 Hz wall
             client.conn.mav.set_position_target_local_ned_send(0, 1, 1, apm.MAV_FRAME_LOCAL_NED, 0b110111000111,
