@@ -123,9 +123,14 @@ def stack(tmp_path):
         gcs.close()
 
 
-def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_truth(stack):
+@pytest.mark.parametrize("setpoint", ["rates", "velocity"])
+def test_companion_keeps_arducopter_sitl_inside_the_barrier_on_the_simulator_truth(stack, setpoint):
+    """``fly`` streams thrust + body rates, or GUIDED velocity targets (SET_POSITION_TARGET_LOCAL_NED, as MAVSDK's
+    set_velocity_ned and MAVROS send them: issue 15); either way ArduCopter receives the companion's safe
+    SET_ATTITUDE_TARGET."""
     tmp, gcs, pc, procs = stack
     fly = procs.start("fly", [sys.executable, "-m", "companion", "fly", "--connect", f"udpin:127.0.0.1:{pc}",
+                              "--setpoint", setpoint,
                               "--scenario", str(tmp / "scenario.toml"), "--arm-timeout", "90",
                               "--connect-timeout", "120", "--telemetry-timeout", "10"], merged=False)
     origin, asked, texts, start = None, 0.0, [], time.monotonic()
