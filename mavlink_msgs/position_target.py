@@ -85,6 +85,7 @@ class PositionTarget:
     yaw_rate: float
     target_system: int = 1
     target_component: int = 1
+    global_msg: bool = False    # it came as SET_POSITION_TARGET_GLOBAL_INT (pos is degE7, degE7, m)
 
     @classmethod
     def from_msg(cls, msg) -> "PositionTarget":
@@ -93,13 +94,13 @@ class PositionTarget:
         return cls(int(msg.time_boot_ms), int(msg.coordinate_frame), int(msg.type_mask), pos,
                    (float(msg.vx), float(msg.vy), float(msg.vz)), (float(msg.afx), float(msg.afy), float(msg.afz)),
                    float(msg.yaw), float(msg.yaw_rate),
-                   int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0)))
+                   int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0)), g)
 
     def to_msg(self):
         args = (self.time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component, self.frame,
                 self.type_mask)
         tail = (*self.vel, *self.acc, self.yaw, self.yaw_rate)
-        if self.frame in GLOBAL_FRAMES:
+        if self.global_msg:
             return mavlink.MAVLink_set_position_target_global_int_message(
                 *args, int(self.pos[0]), int(self.pos[1]), self.pos[2], *tail)
         return mavlink.MAVLink_set_position_target_local_ned_message(*args, *self.pos, *tail)
@@ -110,7 +111,7 @@ class PositionTarget:
 
     @property
     def is_global(self) -> bool:
-        return self.frame in GLOBAL_FRAMES
+        return self.global_msg
 
     def kind(self) -> str:
         """What it mainly asks for, for messages and counters: position, velocity, acceleration or yaw."""
@@ -122,8 +123,10 @@ class PositionTarget:
             return "acceleration"
         return "yaw"
 
-    def validate(self, *, global_ok: bool = True) -> str | None:
-        """Why this target cannot be flown, or None."""
+    def validate(self, *, global_ok: bool = True, origin: "GlobalOrigin | None" = None,
+                 home_alt: float | None = None) -> str | None:
+        """Why this target cannot be flown, or None.  ``origin`` (and ``home_alt``): a global point must then lie
+        within MAX_DISTANCE of it."""
         tm = self.type_mask
         if tm & ~KNOWN_BITS & 0xFFFF:
             return f"type_mask {tm} has unknown bits"
@@ -132,6 +135,10 @@ class PositionTarget:
         if self.frame not in LOCAL_FRAMES + GLOBAL_FRAMES:
             return (f"coordinate_frame {self.frame} is not supported (LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED, "
                     f"BODY_OFFSET_NED, BODY_FRD, GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT)")
+        if (self.frame in GLOBAL_FRAMES) != self.global_msg:
+            need = "GLOBAL_INT or GLOBAL_RELATIVE_ALT_INT" if self.global_msg else "a local or body frame"
+            return (f"coordinate_frame {self.frame} in SET_POSITION_TARGET_"
+                    f"{'GLOBAL_INT' if self.global_msg else 'LOCAL_NED'}: it takes {need}")
         if self.is_global and not global_ok:
             return "a global target needs the vehicle's origin (GPS_GLOBAL_ORIGIN or HOME_POSITION), not known yet"
         if tm & (POSITION_IGNORE | VELOCITY_IGNORE | ACCEL_IGNORE | YAW_IGNORE | YAW_RATE_IGNORE) == (
@@ -159,6 +166,18 @@ class PositionTarget:
                     return f"{what} {'xyz'[i]}={vec[i]:g} is beyond {lim:g}"
         if self.given(YAW_RATE_IGNORE) and abs(self.yaw_rate) > MAX_YAW_RATE:
             return f"yaw_rate={self.yaw_rate:g} rad/s is beyond {MAX_YAW_RATE:.1f}"
+        if self.frame in BODY_FRAMES:
+            # The heading mixes x and y: with one of a pair ignored neither NED axis is known (as PX4 sees it).
+            for bx, by, what in ((X_IGNORE, Y_IGNORE, "x, y"), (VX_IGNORE, VY_IGNORE, "vx, vy"),
+                                 (AX_IGNORE, AY_IGNORE, "afx, afy")):
+                if self.given(bx) != self.given(by):
+                    return f"type_mask {tm}: a body frame needs {what} both given or both ignored (the heading mixes them)"
+        if self.is_global and origin is not None:
+            ned = global_to_local(int(self.pos[0]), int(self.pos[1]), self.pos[2], origin,
+                                  self.frame == GLOBAL_RELATIVE_ALT_INT, home_alt)
+            for i, name in enumerate(("north", "east", "down")):
+                if self.given((X_IGNORE, Y_IGNORE, Z_IGNORE)[i]) and abs(ned[i]) > MAX_DISTANCE:
+                    return f"the global point is {ned[i]:.0f} m {name} of the origin, beyond {MAX_DISTANCE:g} m"
         return None
 
 
@@ -179,7 +198,8 @@ def global_to_local(lat_e7: int, lon_e7: int, alt: float, origin: GlobalOrigin, 
     ``relative_alt``: ``alt`` is above home (home at ``home_alt`` AMSL, the origin's when not known)."""
     lat0 = math.radians(origin.lat * 1e-7)
     n = math.radians((lat_e7 - origin.lat) * 1e-7) * EARTH_RADIUS
-    e = math.radians((lon_e7 - origin.lon) * 1e-7) * EARTH_RADIUS * math.cos(lat0)
+    dlon = ((lon_e7 - origin.lon) * 1e-7 + 180.0) % 360.0 - 180.0     # the short way across ±180°
+    e = math.radians(dlon) * EARTH_RADIUS * math.cos(lat0)
     amsl = alt + (origin.alt if home_alt is None else home_alt) if relative_alt else alt
     return n, e, -(amsl - origin.alt)
 
@@ -201,16 +221,12 @@ def resolve(t: PositionTarget, pos_now, yaw_now: float, origin: GlobalOrigin | N
     acc = [t.acc[i] if g((AX_IGNORE, AY_IGNORE, AZ_IGNORE)[i]) else None for i in range(3)]
     yaw = t.yaw if g(YAW_IGNORE) else None
     if t.frame in BODY_FRAMES:
-        # x forward, y right of the heading: rotate the horizontal parts by the yaw; yaw relative to the heading.
+        # x forward, y right of the heading: rotate the horizontal parts by the yaw (validate() has both of each pair
+        # given or both ignored); yaw relative to the heading.
         c, s = math.cos(yaw_now), math.sin(yaw_now)
         for vec in (pos, vel, acc):
-            if vec[0] is not None or vec[1] is not None:
-                fx, fy = vec[0] or 0.0, vec[1] or 0.0
-                # An axis ignored in the body frame mixes into both NED axes: keep it only if both are given.
-                both = vec[0] is not None and vec[1] is not None
-                nx, ny = c * fx - s * fy, s * fx + c * fy
-                vec[0], vec[1] = (nx, ny) if both else (nx if vec[0] is not None else None,
-                                                       ny if vec[1] is not None else None)
+            if vec[0] is not None and vec[1] is not None:
+                vec[0], vec[1] = c * vec[0] - s * vec[1], s * vec[0] + c * vec[1]
         if yaw is not None:
             yaw = yaw_now + yaw
     if t.frame in RELATIVE_FRAMES:

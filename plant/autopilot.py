@@ -93,10 +93,7 @@ from dataclasses import dataclass
 from mavlink_msgs.attitude import attitude_error_rates, euler_to_quat, quat_normalize, rotmat_to_quat, wrap_pi
 from mavlink_msgs.dialect import mavlink
 from mavlink_msgs.messages import AttitudeTarget
-from mavlink_msgs.position_target import (AX_IGNORE, AY_IGNORE, BODY_FRAMES, GLOBAL_FRAMES, GLOBAL_RELATIVE_ALT_INT,
-                                          LOCAL_FRAMES, MAX_DISTANCE, VX_IGNORE, VY_IGNORE, X_IGNORE, Y_IGNORE,
-                                          Z_IGNORE, GlobalOrigin, LocalReference, PositionTarget, global_to_local,
-                                          resolve)
+from mavlink_msgs.position_target import GlobalOrigin, LocalReference, PositionTarget, resolve
 
 from . import geo
 from .params import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST, Params, defaults
@@ -604,34 +601,10 @@ class Autopilot:
                 + (f" (OFFBOARD again, {was[0]} failsafe cleared)" if was else ""))
 
     # -- position targets (SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT) -----------------------
-    def position_target_problem(self, target: PositionTarget, global_msg: bool) -> str | None:
-        """Why a position target cannot be flown (the node rejects it with this reason), or None.
-
-        ``global_msg``: it came as SET_POSITION_TARGET_GLOBAL_INT (else _LOCAL_NED).  Beyond
-        :meth:`PositionTarget.validate`: the frame must be one of the message's kind (a local message in a global
-        frame would read metres as degE7), a body frame needs its horizontal pair together (the heading mixes x and
-        y: with one ignored, neither NED axis is known, as PX4 sees it), and a global point must lie within
-        MAX_DISTANCE of the origin."""
-        if target.frame in LOCAL_FRAMES + GLOBAL_FRAMES and target.is_global != global_msg:
-            need = "GLOBAL_INT or GLOBAL_RELATIVE_ALT_INT" if global_msg else "a local or body frame"
-            return (f"coordinate_frame {target.frame} in "
-                    f"SET_POSITION_TARGET_{'GLOBAL_INT' if global_msg else 'LOCAL_NED'}: it takes {need}")
-        why = target.validate(global_ok=True)        # the plant always knows its origin: it is the vehicle
-        if why is not None:
-            return why
-        if target.frame in BODY_FRAMES:
-            for bx, by, what in ((X_IGNORE, Y_IGNORE, "x, y"), (VX_IGNORE, VY_IGNORE, "vx, vy"),
-                                 (AX_IGNORE, AY_IGNORE, "afx, afy")):
-                if target.given(bx) != target.given(by):
-                    return (f"type_mask {target.type_mask}: a body frame needs {what} both given or both "
-                            f"ignored (the heading mixes them)")
-        if target.is_global:
-            ned = global_to_local(int(target.pos[0]), int(target.pos[1]), target.pos[2], ORIGIN,
-                                  target.frame == GLOBAL_RELATIVE_ALT_INT, geo.HOME_ALT)
-            for i, name in enumerate(("north", "east", "down")):
-                if target.given((X_IGNORE, Y_IGNORE, Z_IGNORE)[i]) and abs(ned[i]) > MAX_DISTANCE:
-                    return f"the global point is {ned[i]:.0f} m {name} of the origin, beyond {MAX_DISTANCE:g} m"
-        return None
+    def position_target_problem(self, target: PositionTarget) -> str | None:
+        """Why a position target cannot be flown (the node rejects it with this reason), or None:
+        :meth:`PositionTarget.validate` with the plant's own origin (it is the vehicle: it always knows it)."""
+        return target.validate(global_ok=True, origin=ORIGIN, home_alt=geo.HOME_ALT)
 
     @property
     def tracking(self) -> bool:

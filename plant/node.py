@@ -370,7 +370,7 @@ class Node:
                 return self._stop_target()
             target = PositionTarget.from_msg(msg)
             ap = self.v.autopilot
-            why = ap.position_target_problem(target, t == "SET_POSITION_TARGET_GLOBAL_INT")
+            why = ap.position_target_problem(target)
             if why is not None:
                 self.counters.rejected_setpoints += 1
                 if ap.ardupilot and ap.offboard:

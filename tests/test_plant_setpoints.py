@@ -224,8 +224,7 @@ def test_bad_targets_are_refused_with_the_reason_and_never_flown(msg, reason):
     sim.send(local(POSITION, pos=(1.0, 0.0, -5.0)))
     before = sim.ap.target
     assert sim.send(msg) is None
-    assert sim.ap.position_target_problem(PositionTarget.from_msg(msg),
-                                          msg.get_type() == "SET_POSITION_TARGET_GLOBAL_INT") is not None
+    assert sim.ap.position_target_problem(PositionTarget.from_msg(msg)) is not None
     assert sim.node.counters.rejected_setpoints == 1 and sim.ap.target is before
     assert f"rejected setpoint: {msg.get_type()} " in sim.text and reason in sim.text, sim.text
 

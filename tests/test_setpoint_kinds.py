@@ -109,6 +109,8 @@ def test_a_global_target_is_placed_from_the_vehicles_origin():
     (local_target(ALL_IGNORED), "nothing to fly"),
     (local_target(VEL_ONLY | 512), "FORCE_SET"),
     (local_target(VEL_ONLY, frame=3), "coordinate_frame"),
+    (local_target(VEL_ONLY, frame=GLOBAL_INT), "coordinate_frame 5 in"),
+    (local_target(VEL_ONLY | 16, frame=BODY_NED, vel=(1.0, 0.0, 0.0)), "both given or both ignored"),
     (M.MAVLink_set_position_target_global_int_message(0, 1, 1, 11, POS_ONLY, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0),
      "coordinate_frame"),
     (M.MAVLink_set_attitude_target_message(1012, 1, 1, 64, list(euler_to_quat(0.1, 0, 0)), 0, 0, 0, 0.5), "thrust"),

@@ -943,7 +943,8 @@ class CompanionCore:
         if wrong is not None:
             return wrong
         tg = PositionTarget.from_msg(msg)
-        why = tg.validate(global_ok=self._origin is not None) or self._thrust_refusal()
+        why = (tg.validate(global_ok=self._origin is not None, origin=self._origin, home_alt=self._home_alt)
+               or self._thrust_refusal())
         state = self.filter.state
         if why is None and state is None:
             why = "no state estimate yet (telemetry): a target is resolved on the vehicle's position"
