@@ -162,3 +162,33 @@ def test_telemetry_too_sparse_to_fly_on_makes_arducopter_brake_on_its_own(procs,
         assert rig.pump(3.0, until=lambda: len(safe_setpoints(rig, t_back)) > 20)
     finally:
         rig.close()
+
+
+def test_a_guided_velocity_target_reaches_arducopter_as_safe_attitude_targets(procs, scenario, tmp_path):  # noqa: F811
+    """Issue 15: ArduPilot GUIDED's velocity target (SET_POSITION_TARGET_LOCAL_NED velocity only, as MAVSDK's
+    set_velocity_ned and MAVROS send it) is made safe: ArduCopter receives the companion's SET_ATTITUDE_TARGET
+    (thrust + all three body rates, type_mask 128), never the target's own bytes; before GUID_OPTIONS bit 3 nothing."""
+    rig = ardurig(procs, scenario, tmp_path, guid_options=0)
+    rig.cmdr_mode = None
+    target = lambda: apm.MAVLink_set_position_target_local_ned_message(   # noqa: E731
+        0, 1, 1, apm.MAV_FRAME_LOCAL_NED, 0b110111000111, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    try:
+        rig.up()
+        rig.pump(1.0)
+        t0, sent = time.monotonic(), []
+        for _ in range(10):
+            sent.append(rig.cmdr.send(target()))
+            rig.pump(0.05)
+        assert safe_setpoints(rig, t0) == []                       # thrust would be a climb-rate demand: nothing
+        assert first_text(rig.gcs, "refused setpoint", t0), [s for _, s in rig.gcs.texts(t0)]
+        rig.params["GUID_OPTIONS"] = 8.0
+        assert rig.pump(4.0, until=lambda: first_text(rig.gcs, "thrust is throttle"))
+        t1 = time.monotonic()
+        for _ in range(30):
+            sent.append(rig.cmdr.send(target()))
+            rig.pump(0.05)
+        sats = safe_setpoints(rig, t1)
+        assert len(sats) > 20 and all(m.type_mask == 128 and 0.0 < m.thrust < 1.0 for m in sats)
+        assert not [d for _, d, _ in rig.veh.rx if d in sent]     # the target itself never reaches the vehicle
+    finally:
+        rig.close()

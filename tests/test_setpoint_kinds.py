@@ -211,3 +211,29 @@ def test_the_same_position_stream_straight_to_the_plant_leaves(raw_position_stre
     _, bare = raw_position_stream
     lat = next(b for b in bare["barriers"] if b["kind"] == "lateral_position")
     assert lat["excess"] > 0.3, lat["excess"]
+
+
+@pytest.mark.parametrize("autopilot, custom_mode, persists", [(M.MAV_AUTOPILOT_ARDUPILOTMEGA, 4, True),
+                                                                (M.MAV_AUTOPILOT_PX4, 6 << 16, False)])
+def test_a_position_target_sent_once_persists_only_for_ardupilot(autopilot, custom_mode, persists):
+    """ArduCopter flies a position-only GUIDED target to the end (DroneKit's simple_goto sends one): the companion
+    keeps flying it after the commander falls silent.  PX4 needs the stream: after the commander timeout, the
+    braking hold."""
+    core = core_with_vehicle(autopilot=autopilot, custom_mode=custom_mode)   # its ticks: ms 1000 + 4k at 0.004k s
+    veh = new_encoder(1, 1)
+    if autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA:           # GUID_OPTIONS bit 3 confirmed: thrust is thrust
+        m, raw = parsed(M.MAVLink_param_value_message(b"GUID_OPTIONS", 8.0, M.MAV_PARAM_TYPE_INT32, 1, 0), veh)
+        core.from_vehicle(m, raw, 0.009)
+    m, raw = parsed(local_target(POS_ONLY, pos=(1.0, 0.0, -3.0)), new_encoder(245, 190))
+    assert len(safe_out(core.from_ground(m, raw, 0.01, "commander"))) == 1
+    for k in range(3, 300):                                   # 1.2 s of telemetry on time, the commander silent
+        ms, wall = 1000 + 4 * k, 0.004 * k
+        for msg in (M.MAVLink_local_position_ned_message(ms, 0.0, 0.0, -3.0, 0.0, 0.0, 0.0),
+                    M.MAVLink_attitude_message(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)):
+            m, raw = parsed(msg, veh)
+            core.from_vehicle(m, raw, wall)
+        core.decide(wall)
+    assert (core.hold is None) == persists, core.hold
+    assert core.hold in (None, "commander")
+    if persists:   # still flying toward x = 1 m: the nominal pitches nose down (torque about y negative)
+        assert core.last_record.nominal[2] < 0.0

@@ -319,7 +319,7 @@ class SafetyFilter:
         self._state = state
         if self._nominal is None:
             return None
-        if state.t - self._nominal_t > self.nominal_timeout:
+        if state.t - self._nominal_t > self.nominal_timeout and not getattr(self._nominal, "persist", False):
             self.counters.stale_nominal += 1
             return None
         return self._step()

@@ -14,6 +14,10 @@ current state — so each kind is held as a *reference* and turned into that nom
   forward (v_d = v), an axis the target leaves out entirely is braked and held (v_d = 0, r_d = r).  Yaw: the
   target's, else held at the vehicle's yaw when the target arrived; a yaw rate is fed forward.
 
+A nominal goes stale after the commander timeout, like a rate command (then the braking hold), except a
+position-only target to an ArduPilot vehicle: ArduCopter flies those to the end and holds there (DroneKit's
+``simple_goto`` sends one), so the companion holds that reference until the next setpoint (``persist``).
+
 The vehicle then receives what the filter sends: thrust + body rates (SET_ATTITUDE_TARGET type_mask 128), which
 PX4 flies in OFFBOARD and ArduCopter in GUIDED (GUID_OPTIONS bit 3), as for a rate commander.
 """
@@ -56,6 +60,7 @@ class ReferenceSetpoint:
     yaw_hold: float
     profile: Profile
     model: Model
+    persist: bool = False     # held until replaced, not only for the nominal timeout (ArduCopter's position targets)
 
     def command(self, state: VehicleState) -> RateCommand:
         ref = self.ref

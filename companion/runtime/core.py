@@ -953,7 +953,11 @@ class CompanionCore:
         yaw = math.atan2(state.R[1][0], state.R[0][0])
         ref = resolve(tg, state.pos, yaw, self._origin, self._home_alt)
         self.counters.targets += 1
-        return self._take_nominal(ReferenceSetpoint(ref, yaw, self.profile, self.model), tg.time_boot_ms / 1000.0, now)
+        # ArduCopter flies a position-only target to the end (no GUID_TIMEOUT for it): held until the next setpoint.
+        persist = (self.dialect == "ardupilot" and all(p is not None for p in ref.pos)
+                   and all(v is None for v in ref.vel + ref.acc))
+        return self._take_nominal(ReferenceSetpoint(ref, yaw, self.profile, self.model, persist),
+                                  tg.time_boot_ms / 1000.0, now)
 
     def _take_nominal(self, nominal, stamp: float, now: float) -> list[Out]:
         """A valid setpoint is the newest nominal: answered now or with the next tick."""
