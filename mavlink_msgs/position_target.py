@@ -53,6 +53,10 @@ LOCAL_FRAMES = (LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED, BODY_OFFSET_NED, BODY_FRD
 GLOBAL_FRAMES = (GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT)
 BODY_FRAMES = (BODY_NED, BODY_OFFSET_NED, BODY_FRD)
 RELATIVE_FRAMES = (LOCAL_OFFSET_NED,) + BODY_FRAMES
+# ArduPilot also takes the float frames' numbers in the _INT message (and in a guided MISSION_ITEM): the same meaning.
+GLOBAL_FRAME_ALIASES = {mavlink.MAV_FRAME_GLOBAL: GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT: GLOBAL_RELATIVE_ALT_INT}
+POSITION_ONLY = VELOCITY_IGNORE | ACCEL_IGNORE | YAW_IGNORE | YAW_RATE_IGNORE
+GUIDED_GOTO = 2            # MISSION_ITEM(_INT).current: ArduPilot's "fly to this point now" (GUIDED)
 
 # What a target may ask for: beyond these it is not a setpoint any multicopter flies (and a float32 overflow
 # or a unit slip is caught here with a reason, not by the cascade).
@@ -91,7 +95,10 @@ class PositionTarget:
     def from_msg(cls, msg) -> "PositionTarget":
         g = msg.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"
         pos = (int(msg.lat_int), int(msg.lon_int), float(msg.alt)) if g else (float(msg.x), float(msg.y), float(msg.z))
-        return cls(int(msg.time_boot_ms), int(msg.coordinate_frame), int(msg.type_mask), pos,
+        frame = int(msg.coordinate_frame)
+        if g:
+            frame = GLOBAL_FRAME_ALIASES.get(frame, frame)
+        return cls(int(msg.time_boot_ms), frame, int(msg.type_mask), pos,
                    (float(msg.vx), float(msg.vy), float(msg.vz)), (float(msg.afx), float(msg.afy), float(msg.afz)),
                    float(msg.yaw), float(msg.yaw_rate),
                    int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0)), g)
@@ -179,6 +186,24 @@ class PositionTarget:
                 if self.given((X_IGNORE, Y_IGNORE, Z_IGNORE)[i]) and abs(ned[i]) > MAX_DISTANCE:
                     return f"the global point is {ned[i]:.0f} m {name} of the origin, beyond {MAX_DISTANCE:g} m"
         return None
+
+
+def guided_goto(msg) -> PositionTarget | None:
+    """ArduPilot's guided goto — MISSION_ITEM or MISSION_ITEM_INT with current = 2 and NAV_WAYPOINT (MAVProxy's
+    ``guided``, QGroundControl's and Mission Planner's "fly here") — as the position-only global target it is;
+    None for any other mission item."""
+    if msg.get_type() not in ("MISSION_ITEM", "MISSION_ITEM_INT") or msg.current != GUIDED_GOTO \
+            or msg.command != mavlink.MAV_CMD_NAV_WAYPOINT:
+        return None
+    if msg.get_type() == "MISSION_ITEM":        # degrees as floats
+        lat, lon = msg.x, msg.y
+        lat = int(round(lat * 1e7)) if math.isfinite(lat) else 1 << 40      # validate() says why
+        lon = int(round(lon * 1e7)) if math.isfinite(lon) else 1 << 40
+    else:
+        lat, lon = int(msg.x), int(msg.y)
+    frame = GLOBAL_FRAME_ALIASES.get(int(msg.frame), int(msg.frame))
+    return PositionTarget(0, frame, POSITION_ONLY, (lat, lon, float(msg.z)), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                          0.0, 0.0, int(msg.target_system), int(msg.target_component), True)
 
 
 @dataclass(frozen=True, slots=True)

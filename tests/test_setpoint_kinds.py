@@ -237,3 +237,47 @@ def test_a_position_target_sent_once_persists_only_for_ardupilot(autopilot, cust
     assert core.hold in (None, "commander")
     if persists:   # still flying toward x = 1 m: the nominal pitches nose down (torque about y negative)
         assert core.last_record.nominal[2] < 0.0
+
+
+def ardupilot_core_with_origin():
+    core = core_with_vehicle(autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode=4)
+    veh = new_encoder(1, 1)
+    for msg in (M.MAVLink_param_value_message(b"GUID_OPTIONS", 8.0, M.MAV_PARAM_TYPE_INT32, 1, 0),
+                M.MAVLink_gps_global_origin_message(473977420, 85455940, 488000, 0)):
+        m, raw = parsed(msg, veh)
+        core.from_vehicle(m, raw, 0.009)
+    return core
+
+
+@pytest.mark.parametrize("role", ["commander", "gcs"])
+def test_an_ardupilot_guided_goto_is_flown_through_the_filter_not_forwarded(role):
+    """MAVProxy's ``guided`` / a GCS's "fly here" to ArduCopter is MISSION_ITEM_INT current = 2: forwarded, the vehicle
+    would fly it outside the filter.  The companion flies it as a held position target and acks it as ArduCopter."""
+    core = ardupilot_core_with_origin()
+    goto = M.MAVLink_mission_item_int_message(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 2, 1, 0, 0, 0, 0,
+                                              473977420 + 90, 85455940, 3.0, 0)
+    m, raw = parsed(goto, new_encoder(245, 190) if role == "commander" else new_encoder(255, 190))
+    out = core.from_ground(m, raw, 0.01, role)
+    assert not forwarded(out) and len(safe_out(out)) == 1
+    acks = [o.msg.type for o in out if o.msg is not None and o.msg.get_type() == "MISSION_ACK"]
+    assert acks == [M.MAV_MISSION_ACCEPTED]
+    nom = core.filter._nominal
+    assert nom.persist and nom.ref.pos == pytest.approx((math.radians(90e-7) * 6378137.0, 0.0, -3.0), abs=1e-6)
+
+
+def test_a_guided_goto_before_the_origin_is_denied_and_other_mission_items_keep_their_verdict():
+    core = core_with_vehicle(autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode=4)
+    goto = M.MAVLink_mission_item_int_message(1, 1, 0, 6, 16, 2, 1, 0, 0, 0, 0, 473977420, 85455940, 3.0, 0)
+    out = send(core, goto)
+    assert not forwarded(out) and not safe_out(out)
+    assert [o.msg.type for o in out if o.msg is not None and o.msg.get_type() == "MISSION_ACK"] == [M.MAV_MISSION_DENIED]
+    item = M.MAVLink_mission_item_int_message(1, 1, 0, 6, 16, 0, 1, 0, 0, 0, 0, 473977420, 85455940, 3.0, 0)
+    assert not forwarded(send(core, item))                            # a mission item from the commander: refused
+    assert forwarded(send(core, item, role="gcs", src=(255, 190)))    # the operator's mission: as before
+
+
+def test_arduPilots_float_frame_numbers_mean_the_int_frames_in_a_global_target():
+    msg = M.MAVLink_set_position_target_global_int_message(0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, POS_ONLY,
+                                                           473977420, 85455940, 3.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    tg = PositionTarget.from_msg(parsed(msg, new_encoder(245, 190))[0])
+    assert tg.frame == GLOBAL_RELATIVE_ALT_INT and tg.validate() is None

@@ -38,7 +38,7 @@ from mavlink_msgs.attitude import euler_to_quat
 from mavlink_msgs.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
 from mavlink_msgs.messages import (RATES_IGNORE, AttitudeTarget, command_ack, f32, heartbeat, param_id,
                                    param_value, statustext, stop_target)
-from mavlink_msgs.position_target import GlobalOrigin, PositionTarget, resolve
+from mavlink_msgs.position_target import GlobalOrigin, PositionTarget, guided_goto, resolve
 from mavlink_msgs.profile import Profile
 
 from ..law.config import BarrierSet, KIND_CODES
@@ -838,6 +838,10 @@ class CompanionCore:
             self.counters.wrong_target += 1     # one vehicle: the commander talks to it and nobody else
             return self._refuse(msg, Verdict(REFUSE, f"the vehicle is system {self.system_id}",
                                              f"{mtype} for system {msg.target_system}"), role, now)
+        goto = (guided_goto(msg) if self.dialect == "ardupilot" and mtype in ("MISSION_ITEM", "MISSION_ITEM_INT")
+                else None)
+        if goto is not None:
+            return self._on_guided_goto(msg, goto, now)
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             tail = (msg.param5, msg.param6, msg.param7) if mtype == "COMMAND_LONG" else (msg.x, msg.y, msg.z)
             v = command_verdict(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, *tail), role,
@@ -935,19 +939,16 @@ class CompanionCore:
             nominal = RateCommand(thrust_force(sp.thrust, R33, self.profile, self.angle_boost), *sp.commanded_rates())
         return self._take_nominal(nominal, sp.time_boot_ms / 1000.0, now)
 
-    def _on_position_target(self, msg, now: float) -> list[Out]:
-        """SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT: resolved to LOCAL_NED on the estimate (relative and body
-        frames from the vehicle's position and yaw now, global ones from its origin) and held as the nominal
-        cascade's reference (law/setpoints.py)."""
+    def _on_position_target(self, msg, now: float, tg: PositionTarget | None = None) -> list[Out]:
+        """SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT (or ``tg``, a guided goto's): resolved to LOCAL_NED on the
+        estimate (relative and body frames from the vehicle's position and yaw now, global ones from its origin)
+        and held as the nominal cascade's reference (law/setpoints.py)."""
         wrong = self._setpoint_refusal(msg, now)
         if wrong is not None:
             return wrong
-        tg = PositionTarget.from_msg(msg)
-        why = (tg.validate(global_ok=self._origin is not None, origin=self._origin, home_alt=self._home_alt)
-               or self._thrust_refusal())
+        tg = PositionTarget.from_msg(msg) if tg is None else tg
+        why = self._target_refusal(tg)
         state = self.filter.state
-        if why is None and state is None:
-            why = "no state estimate yet (telemetry): a target is resolved on the vehicle's position"
         if why is not None:
             return self._refuse_setpoint(why, now)
         yaw = math.atan2(state.R[1][0], state.R[0][0])
@@ -958,6 +959,23 @@ class CompanionCore:
                    and all(v is None for v in ref.vel + ref.acc))
         return self._take_nominal(ReferenceSetpoint(ref, yaw, self.profile, self.model, persist),
                                   tg.time_boot_ms / 1000.0, now)
+
+    def _target_refusal(self, tg: PositionTarget) -> str | None:
+        why = (tg.validate(global_ok=self._origin is not None, origin=self._origin, home_alt=self._home_alt)
+               or self._thrust_refusal())
+        if why is None and self.filter.state is None:
+            why = "no state estimate yet (telemetry): a target is resolved on the vehicle's position"
+        return why
+
+    def _on_guided_goto(self, msg, tg: PositionTarget, now: float) -> list[Out]:
+        """ArduPilot's guided goto (MISSION_ITEM(_INT) current = 2: MAVProxy's ``guided``, a GCS's "fly here"), from
+        either role: not forwarded (the vehicle would fly it outside the filter) but flown as a position-only target,
+        held until the next setpoint as ArduCopter holds it; answered with the MISSION_ACK ArduCopter would send."""
+        why = self._target_refusal(tg) if self._setpoint_refusal(msg, now) is None else "wrong target"
+        ack = Out(GROUND, msg=mavlink.MAVLink_mission_ack_message(
+            msg.get_srcSystem(), msg.get_srcComponent(),
+            mavlink.MAV_MISSION_ACCEPTED if why is None else mavlink.MAV_MISSION_DENIED, getattr(msg, "mission_type", 0)))
+        return self._on_position_target(msg, now, tg) + [ack]
 
     def _take_nominal(self, nominal, stamp: float, now: float) -> list[Out]:
         """A valid setpoint is the newest nominal: answered now or with the next tick."""

@@ -37,7 +37,8 @@ _REFUSED_FAMILIES = (
     (BYPASS_SETPOINTS, "it would bypass the barriers (attitude and position targets are made safe; actuator and "
                        "manual inputs cannot be)"),
     (("MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
-      "MISSION_WRITE_PARTIAL_LIST"), "a mission (or ArduPilot's guided MISSION_ITEM) flies outside the filter"),
+      "MISSION_WRITE_PARTIAL_LIST"), "a mission flies outside the filter (ArduPilot's guided goto, current = 2, "
+                                     "is made safe)"),
     (("PARAM_SET", "PARAM_EXT_SET", "PARAM_MAP_RC"), "the vehicle's parameters are the operator's"),
     (("FILE_TRANSFER_PROTOCOL",), "file transfer writes the vehicle's files and parameters"),
     (("SET_HOME_POSITION", "SET_GPS_GLOBAL_ORIGIN"), "it moves the frame the barriers are defined in"),
@@ -219,6 +220,9 @@ def table() -> str:
              "filtered through the barrier QPs; the vehicle gets the safe one (thrust + body rates)"),
             ("SET_POSITION_TARGET_LOCAL_NED, _GLOBAL_INT (position, velocity, acceleration, yaw, yaw rate)", SAFE, SAFE,
              "the nominal cascade's reference; the vehicle gets the safe SET_ATTITUDE_TARGET"),
+            ("MISSION_ITEM(_INT) with current = 2, NAV_WAYPOINT (ArduPilot's guided goto: MAVProxy `guided`, a GCS's "
+             "\"fly here\")", SAFE, SAFE, "a position-only target held until the next setpoint, as ArduCopter holds it; "
+             "MISSION_ACK"),
             (", ".join(BYPASS_SETPOINTS), REFUSE, REFUSE, _REFUSED_MESSAGE[BYPASS_SETPOINTS[0]]
              + "; `allow` in the config lets one through")]
     rows.append(("QS_* PARAM_SET (any component)", REFUSE, "signed only (with a key); else refused unless "
