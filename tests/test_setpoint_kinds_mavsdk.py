@@ -72,27 +72,33 @@ def fly(port: int, kind: str, seconds: float = FLY_S) -> dict:
     return asyncio.run(asyncio.wait_for(mavsdk_kind(port, kind, seconds), 40))
 
 
-def extents(truth):
+def flight(tmp_path, kind: str, through: bool):
+    """One MAVSDK flight of ``kind``, through the companion or straight to the plant: (report, truth extents
+    (max |x|, max |y|, min z, max z), the companion's counters or None)."""
+    require_mavsdk()
+    scn, truth = scenario_file(tmp_path), tmp_path / "truth.csv"
+    port, counters = free_udp_port(), None
+    with Procs(tmp_path) as procs:
+        if through:
+            start_companion(procs, scn, start_plant(procs, scn, truth), port, free_udp_port())
+        else:
+            start_plant(procs, scn, truth, connect=f"udpout:127.0.0.1:{port}")
+        rep = fly(port, kind, FLY_S if through else STRAIGHT_S)
+        if through:
+            counters = companion_counters(procs)
+        procs["plant"].stop()
     rows = read_truth(truth)
-    return (max(abs(r["x"]) for r in rows), max(abs(r["y"]) for r in rows), min(r["z"] for r in rows),
-            max(r["z"] for r in rows))
+    ext = (max(abs(r["x"]) for r in rows), max(abs(r["y"]) for r in rows), min(r["z"] for r in rows),
+           max(r["z"] for r in rows))
+    print(f"\nMAVSDK {kind} {'via companion' if through else 'straight'}: is_active {rep['active']}, max |x| "
+          f"{ext[0]:.5f} m, max |y| {ext[1]:.5f}, z {ext[2]:.3f} .. {ext[3]:.3f}, companion {counters}")
+    assert rep["active"] and all(rep["active"]), rep      # the canonical sequence entered OFFBOARD and stayed
+    return rep, ext, counters
 
 
 @pytest.mark.parametrize("kind", ["velocity-ned", "position-ned", "velocity-body", "attitude"])
 def test_mavsdk_setpoint_kind_through_companion_stays_inside(tmp_path, kind):
-    require_mavsdk()
-    scn, truth = scenario_file(tmp_path), tmp_path / "truth.csv"
-    commander = free_udp_port()
-    with Procs(tmp_path) as procs:
-        vport = start_plant(procs, scn, truth)
-        start_companion(procs, scn, vport, commander, free_udp_port())
-        rep = fly(commander, kind)
-        counters = companion_counters(procs)
-        procs["plant"].stop()
-    x, y, zmin, zmax = extents(truth)
-    print(f"\nMAVSDK {kind} via companion: is_active {rep['active']}, max |x| {x:.5f} m, max |y| {y:.5f}, "
-          f"z {zmin:.3f} .. {zmax:.3f}, companion {counters}")
-    assert rep["active"] and all(rep["active"]), rep      # the canonical sequence entered OFFBOARD and stayed
+    _, (x, y, zmin, zmax), counters = flight(tmp_path, kind, through=True)
     assert counters["nominal"] > 50 and counters["intervened"] > 0, counters
     assert x > 1.5                                         # it did fly north, up to the limit
     assert x <= 2.0 + TOL and y <= 2.0 + TOL
@@ -101,14 +107,5 @@ def test_mavsdk_setpoint_kind_through_companion_stays_inside(tmp_path, kind):
 
 @pytest.mark.parametrize("kind", ["velocity-ned", "position-ned", "velocity-body", "attitude"])
 def test_mavsdk_setpoint_kind_straight_to_the_plant_leaves(tmp_path, kind):
-    require_mavsdk()
-    scn, truth = scenario_file(tmp_path), tmp_path / "truth.csv"
-    port = free_udp_port()
-    with Procs(tmp_path) as procs:
-        start_plant(procs, scn, truth, connect=f"udpout:127.0.0.1:{port}")
-        rep = fly(port, kind, STRAIGHT_S)
-        procs["plant"].stop()
-    x, *_ = extents(truth)
-    print(f"\nMAVSDK {kind} straight: is_active {rep['active']}, max |x| {x:.3f} m")
-    assert rep["active"] and all(rep["active"]), rep
+    _, (x, *_), _ = flight(tmp_path, kind, through=False)
     assert x > 2.1
