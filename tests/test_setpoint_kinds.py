@@ -7,6 +7,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from companion.law.nominal import nominal_command
 from companion.law.state import Model
@@ -281,3 +283,44 @@ def test_arduPilots_float_frame_numbers_mean_the_int_frames_in_a_global_target()
                                                            473977420, 85455940, 3.0, 0, 0, 0, 0, 0, 0, 0, 0)
     tg = PositionTarget.from_msg(parsed(msg, new_encoder(245, 190))[0])
     assert tg.frame == GLOBAL_RELATIVE_ALT_INT and tg.validate() is None
+
+
+# Mostly values a real setpoint has (so that many are flown and their safe commands checked), some hostile ones.
+_REAL = st.floats(-20.0, 20.0, width=32)
+F32 = st.one_of(*[_REAL] * 12, st.floats(width=32, allow_nan=True, allow_infinity=True),
+                st.sampled_from([0.0, 1.0, -1.0, 1e4, -1e4, 3.0e38, float("nan"), float("inf")]))
+MASKS = st.one_of(st.sampled_from([VEL_ONLY, POS_ONLY, POS_VEL_YAW, 0b100111111000, 0b110000111111, 0b011111111111,
+                                   0b110111000000, 0b010111000111, 7, 128, 0, 64]), st.integers(0, 0xFFFF))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kind=st.sampled_from(["local", "global", "goto", "attitude"]), mask=MASKS,
+       frame=st.sampled_from([1, 1, 6, 6, 7, 8, 9, 12, 0, 3, 5, 10, 11, 21, 255]),
+       vals=st.lists(F32, min_size=11, max_size=11),
+       ints=st.one_of(st.tuples(st.integers(473977420 - 3000, 473977420 + 3000),
+                                st.integers(85455940 - 3000, 85455940 + 3000)),
+                      st.tuples(st.integers(-2**31, 2**31 - 1), st.integers(-2**31, 2**31 - 1))),
+       dialect=st.sampled_from(["px4", "ardupilot"]))
+def test_hostile_setpoints_never_crash_never_pass_and_every_safe_command_is_finite(kind, mask, frame, vals, ints,
+                                                                                   dialect):
+    """Any field value of any setpoint kind, in any frame, from the commander: the core neither raises nor forwards
+    the setpoint's bytes, and whatever it sends the vehicle is a thrust + body-rates command with finite values in
+    range (the companion's whole promise for input it does not trust)."""
+    core = ardupilot_core_with_origin() if dialect == "ardupilot" else core_with_vehicle()
+    if kind == "local":
+        msg = M.MAVLink_set_position_target_local_ned_message(1012, 1, 1, frame, mask, *vals)
+    elif kind == "global":
+        msg = M.MAVLink_set_position_target_global_int_message(1012, 1, 1, frame, mask, *ints, *vals[2:])
+    elif kind == "goto":
+        msg = M.MAVLink_mission_item_int_message(1, 1, 0, frame, 16, 2, 1, *vals[:4], *ints, vals[4], 0)
+    else:
+        q = vals[:4] if mask & 1 else list(euler_to_quat(*(v if math.isfinite(v) else 0.0 for v in vals[:3])))
+        thrust = abs(vals[7]) % 1.0 if math.isfinite(vals[7]) else vals[7]
+        msg = M.MAVLink_set_attitude_target_message(1012, 1, 1, mask & 0xFF, q, *vals[4:7], thrust)
+    m, raw = parsed(msg, new_encoder(245, 190))
+    out = core.from_ground(m, raw, 0.01, "commander")
+    assert not forwarded(out)
+    for sp in safe_out(out):
+        assert sp.type_mask == 128 and 0.0 <= sp.thrust <= 1.0
+        assert all(math.isfinite(v) and abs(v) <= 35.0 for v in (sp.body_roll_rate, sp.body_pitch_rate,
+                                                                 sp.body_yaw_rate))
