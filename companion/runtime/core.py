@@ -971,11 +971,12 @@ class CompanionCore:
         """ArduPilot's guided goto (MISSION_ITEM(_INT) current = 2: MAVProxy's ``guided``, a GCS's "fly here"), from
         either role: not forwarded (the vehicle would fly it outside the filter) but flown as a position-only target,
         held until the next setpoint as ArduCopter holds it; answered with the MISSION_ACK ArduCopter would send."""
-        why = self._target_refusal(tg) if self._setpoint_refusal(msg, now) is None else "wrong target"
-        ack = Out(GROUND, msg=mavlink.MAVLink_mission_ack_message(
+        wrong = self._setpoint_refusal(msg, now)
+        accepted = wrong is None and self._target_refusal(tg) is None
+        out = wrong if wrong is not None else self._on_position_target(msg, now, tg)
+        return out + [Out(GROUND, msg=mavlink.MAVLink_mission_ack_message(
             msg.get_srcSystem(), msg.get_srcComponent(),
-            mavlink.MAV_MISSION_ACCEPTED if why is None else mavlink.MAV_MISSION_DENIED, getattr(msg, "mission_type", 0)))
-        return self._on_position_target(msg, now, tg) + [ack]
+            mavlink.MAV_MISSION_ACCEPTED if accepted else mavlink.MAV_MISSION_DENIED, getattr(msg, "mission_type", 0)))]
 
     def _take_nominal(self, nominal, stamp: float, now: float) -> list[Out]:
         """A valid setpoint is the newest nominal: answered now or with the next tick."""
