@@ -324,3 +324,25 @@ def test_hostile_setpoints_never_crash_never_pass_and_every_safe_command_is_fini
         assert sp.type_mask == 128 and 0.0 <= sp.thrust <= 1.0
         assert all(math.isfinite(v) and abs(v) <= 35.0 for v in (sp.body_roll_rate, sp.body_pitch_rate,
                                                                  sp.body_yaw_rate))
+
+
+def test_condition_yaw_turns_the_held_ardupilot_target_and_is_refused_without_one():
+    """DroneKit's condition_yaw (MAV_CMD_CONDITION_YAW) in GUIDED: with a velocity target held, it sets that
+    reference's yaw (absolute, or relative to the heading) and is acked; not forwarded; without a held reference the
+    commander's CONDITION_YAW keeps its verdict (refused)."""
+    core = ardupilot_core_with_origin()
+    cy = lambda *p: M.MAVLink_command_long_message(1, 1, M.MAV_CMD_CONDITION_YAW, 0, *p, 0, 0, 0)   # noqa: E731
+    assert not forwarded(send(core, cy(90.0, 20.0, 1.0, 0.0))) and core.counters.refusals() == 1
+    send(core, local_target(VEL_ONLY, vel=(1.0, 0.0, 0.0)))
+    out = send(core, cy(90.0, 20.0, 1.0, 0.0))
+    assert not forwarded(out)
+    assert [o.msg.result for o in out if o.msg is not None and o.msg.get_type() == "COMMAND_ACK"] == \
+        [M.MAV_RESULT_ACCEPTED]
+    assert core.filter.nominal.ref.yaw == pytest.approx(math.pi / 2) and core.filter.nominal.ref.vel[0] == 1.0
+    send(core, cy(30.0, 20.0, -1.0, 1.0))           # 30° counter-clockwise of the heading (0 here)
+    assert core.filter.nominal.ref.yaw == pytest.approx(-math.radians(30.0))
+    nom = core.filter.nominal.command(core.filter.state)
+    assert nom.r < 0.0                              # the cascade turns toward it
+    out = send(core, cy(float("nan"), 0.0, 1.0, 0.0))
+    assert [o.msg.result for o in out if o.msg is not None and o.msg.get_type() == "COMMAND_ACK"] == \
+        [M.MAV_RESULT_DENIED] and core.filter.nominal.ref.yaw == pytest.approx(-math.radians(30.0))

@@ -329,6 +329,15 @@ class SafetyFilter:
         self._state = state
 
     @property
+    def nominal(self):
+        """The held nominal: a RateCommand or a setpoint reference (setpoints.py), None before the first."""
+        return self._nominal
+
+    def retarget(self, nominal) -> None:
+        """Replace the held nominal without renewing its age (a change to it, not a new setpoint)."""
+        self._nominal = nominal
+
+    @property
     def state(self) -> VehicleState | None:
         return self._state
 

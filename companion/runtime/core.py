@@ -30,6 +30,7 @@ directly.  What it does (issue 4):
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 from dataclasses import dataclass, field
@@ -842,6 +843,9 @@ class CompanionCore:
                 else None)
         if goto is not None:
             return self._on_guided_goto(msg, goto, now)
+        if (mtype in ("COMMAND_LONG", "COMMAND_INT") and msg.command == mavlink.MAV_CMD_CONDITION_YAW
+                and self.dialect == "ardupilot" and isinstance(self.filter.nominal, ReferenceSetpoint)):
+            return self._on_condition_yaw(msg, now)
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             tail = (msg.param5, msg.param6, msg.param7) if mtype == "COMMAND_LONG" else (msg.x, msg.y, msg.z)
             v = command_verdict(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, *tail), role,
@@ -977,6 +981,27 @@ class CompanionCore:
         return out + [Out(GROUND, msg=mavlink.MAVLink_mission_ack_message(
             msg.get_srcSystem(), msg.get_srcComponent(),
             mavlink.MAV_MISSION_ACCEPTED if accepted else mavlink.MAV_MISSION_DENIED, getattr(msg, "mission_type", 0)))]
+
+    def _on_condition_yaw(self, msg, now: float) -> list[Out]:
+        """MAV_CMD_CONDITION_YAW while a position/velocity target is held (DroneKit's ``condition_yaw`` in GUIDED):
+        ArduCopter would turn its own target's heading; here the held reference's yaw is set (param1 degrees,
+        absolute, or relative to the vehicle's heading with param4 = 1; param3 −1 turns the relative angle
+        counter-clockwise) and the cascade's yaw law turns to it — at its own rate, not param2's."""
+        angle, direction, relative = msg.param1, msg.param3, msg.param4
+        ack = mavlink.MAV_RESULT_ACCEPTED
+        if not (math.isfinite(angle) and math.isfinite(direction) and math.isfinite(relative)) or abs(angle) > 360.0:
+            ack = mavlink.MAV_RESULT_DENIED
+            out = self._refuse_setpoint(f"CONDITION_YAW angle {angle!r} is not a heading in degrees", now)
+        else:
+            ref_sp = self.filter.nominal
+            state = self.filter.state
+            yaw = math.radians(angle)
+            if relative >= 0.5 and state is not None:
+                yaw = math.atan2(state.R[1][0], state.R[0][0]) + (-yaw if direction < 0 else yaw)
+            ref = dataclasses.replace(ref_sp.ref, yaw=yaw, yaw_rate=None)
+            self.filter.retarget(dataclasses.replace(ref_sp, ref=ref))
+            out = []
+        return out + [Out(GROUND, msg=command_ack(msg.command, ack, msg.get_srcSystem(), msg.get_srcComponent()))]
 
     def _take_nominal(self, nominal, stamp: float, now: float) -> list[Out]:
         """A valid setpoint is the newest nominal: answered now or with the next tick."""

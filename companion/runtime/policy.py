@@ -223,6 +223,8 @@ def table() -> str:
             ("MISSION_ITEM(_INT) with current = 2, NAV_WAYPOINT (ArduPilot's guided goto: MAVProxy `guided`, a GCS's "
              "\"fly here\")", SAFE, SAFE, "a position-only target held until the next setpoint, as ArduCopter holds it; "
              "MISSION_ACK"),
+            ("COMMAND_* CONDITION_YAW (ArduPilot, while a position or velocity target is held: DroneKit's condition_yaw)",
+             SAFE, SAFE, "the held target's yaw (turned to by the cascade's yaw law); COMMAND_ACK"),
             (", ".join(BYPASS_SETPOINTS), REFUSE, REFUSE, _REFUSED_MESSAGE[BYPASS_SETPOINTS[0]]
              + "; `allow` in the config lets one through")]
     rows.append(("QS_* PARAM_SET (any component)", REFUSE, "signed only (with a key); else refused unless "
