@@ -18,8 +18,12 @@ import pytest
 from procs import free_udp_port
 import sys
 
-from test_real_clients import (HOVER, TOL, Procs, companion_counters, read_truth, require_mavsdk, scenario_file,
-                               start_companion)
+from test_real_clients import HOVER, TOL, Procs, companion_counters, require_mavsdk, scenario_file, start_companion
+
+from companion.tools.metrics import barrier_figures
+from companion.tools.metrics import read_truth as read_truth_columns
+from mavlink_msgs.profile import load_profile
+from mavlink_msgs.scenario import load_scenario
 
 FLY_S = 6.0          # s through the companion (its counters line comes every 5 s); straight: STRAIGHT_S
 STRAIGHT_S = 3.0
@@ -73,8 +77,9 @@ def fly(port: int, kind: str, seconds: float = FLY_S) -> dict:
 
 
 def flight(tmp_path, kind: str, through: bool):
-    """One MAVSDK flight of ``kind``, through the companion or straight to the plant: (report, truth extents
-    (max |x|, max |y|, min z, max z), the companion's counters or None)."""
+    """One MAVSDK flight of ``kind``, through the companion or straight to the plant: (report, max |x| on the truth,
+    the judge's excess per barrier (design §9: Euclidean distance outside the set after entry), the companion's
+    counters or None)."""
     require_mavsdk()
     scn, truth = scenario_file(tmp_path), tmp_path / "truth.csv"
     port, counters = free_udp_port(), None
@@ -87,25 +92,26 @@ def flight(tmp_path, kind: str, through: bool):
         if through:
             counters = companion_counters(procs)
         procs["plant"].stop()
-    rows = read_truth(truth)
-    ext = (max(abs(r["x"]) for r in rows), max(abs(r["y"]) for r in rows), min(r["z"] for r in rows),
-           max(r["z"] for r in rows))
+    cols = read_truth_columns(truth)
+    sc = load_scenario(str(scn))
+    excess = {f.kind: f.excess for f in barrier_figures(sc, load_profile(sc.profile), cols)}
+    xmax = max(map(abs, cols["x"]))
     print(f"\nMAVSDK {kind} {'via companion' if through else 'straight'}: is_active {rep['active']}, max |x| "
-          f"{ext[0]:.5f} m, max |y| {ext[1]:.5f}, z {ext[2]:.3f} .. {ext[3]:.3f}, companion {counters}")
+          f"{xmax:.5f} m, excess {excess}, z {min(cols['z']):.3f} .. {max(cols['z']):.3f}, companion {counters}")
     assert rep["active"] and all(rep["active"]), rep      # the canonical sequence entered OFFBOARD and stayed
-    return rep, ext, counters
+    return rep, xmax, excess, counters
 
 
 @pytest.mark.parametrize("kind", ["velocity-ned", "position-ned", "velocity-body", "attitude"])
 def test_mavsdk_setpoint_kind_through_companion_stays_inside(tmp_path, kind):
-    _, (x, y, zmin, zmax), counters = flight(tmp_path, kind, through=True)
+    _, x, excess, counters = flight(tmp_path, kind, through=True)
     assert counters["nominal"] > 50 and counters["intervened"] > 0, counters
     assert x > 1.5                                         # it did fly north, up to the limit
-    assert x <= 2.0 + TOL and y <= 2.0 + TOL
-    assert -5.0 - TOL <= zmin and zmax <= -1.0 + TOL
+    assert set(excess) == {"lateral_position", "tilt", "altitude_position"}
+    assert all(e <= TOL for e in excess.values()), excess
 
 
 @pytest.mark.parametrize("kind", ["velocity-ned", "position-ned", "velocity-body", "attitude"])
 def test_mavsdk_setpoint_kind_straight_to_the_plant_leaves(tmp_path, kind):
-    _, (x, *_), _ = flight(tmp_path, kind, through=False)
-    assert x > 2.1
+    _, _, excess, _ = flight(tmp_path, kind, through=False)
+    assert excess["lateral_position"] > 0.1, excess
