@@ -414,6 +414,9 @@ def test_a_mavros_style_position_velocity_yaw_stream_flies_the_plant_there(tmp_p
 MAVSDK_CASES = ["velocity_ned", "position_ned", "velocity_body", "attitude"]
 
 
+# In the slow forms: the default suite flies MAVSDK's canonical start straight to the plant for every kind in
+# tests/test_setpoint_kinds_mavsdk.py (each must enter OFFBOARD and leave the box); this one checks the motion itself.
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", MAVSDK_CASES)
 def test_mavsdk_offboard_starts_at_once_on_one_setpoint_and_flies_it(tmp_path, kind):
     """MAVSDK's canonical offboard sequence straight to the plant (PX4 dialect, on the ground): arm, ONE setpoint,
