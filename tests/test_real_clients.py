@@ -187,8 +187,8 @@ async def mavsdk_flight(port: int, *, nose_down_deg: float = 10.0, nose_down_s: 
     return report
 
 
-def run_mavsdk(port: int) -> dict:
-    return asyncio.run(asyncio.wait_for(mavsdk_flight(port), 45))
+def run_mavsdk(port: int, fly_s: float = 9.0) -> dict:
+    return asyncio.run(asyncio.wait_for(mavsdk_flight(port, fly_s=fly_s), 45))
 
 
 def test_mavsdk_offboard_through_companion_stays_inside(tmp_path):
@@ -200,7 +200,8 @@ def test_mavsdk_offboard_through_companion_stays_inside(tmp_path):
     with Procs(tmp_path) as procs:
         vport = start_plant(procs, scn, truth)
         start_companion(procs, scn, vport, commander, free_udp_port())
-        rep = run_mavsdk(commander)
+        rep = run_mavsdk(commander, fly_s=6.0)          # 2 s nose down, then 4 s for the barrier to hold it
+        procs["companion"].stop(check=True)             # SIGTERM: it writes its counters line as it exits
         counters = companion_counters(procs)
         procs["plant"].stop()
     rows = read_truth(truth)
@@ -218,7 +219,8 @@ def test_mavsdk_offboard_through_companion_stays_inside(tmp_path):
     assert tilt <= 0.6 + 0.01
 
 
-def test_mavsdk_same_commands_without_companion_leave(tmp_path):
+@pytest.mark.slow     # the default suite flies the same control straight to the plant for every other setpoint
+def test_mavsdk_same_commands_without_companion_leave(tmp_path):   # kind (test_setpoint_kinds_mavsdk.py)
     """The same MAVSDK command sequence straight to the plant: the vehicle leaves the set (so the check
     above can fail)."""
     require_mavsdk()
@@ -289,7 +291,7 @@ def test_mavproxy_reads_and_sets_companion_parameters(tmp_path):
         mp.wait_for(r"(?s)Requested parameter list.*Received \d+ parameters", 10)
         send("param show QS_*")
         mp.wait_for(r"QS_TLM_TMO\s+\S+", 10)
-        procs["fly"].wait_for(r"fly: t= *6\.\d\d s", 30)   # pushed against x = 2 m for 6 s
+        procs["fly"].wait_for(r"fly: t= *4\.\d\d s", 30)   # pushed against x = 2 m for 4 s
         send("param set QS_LP_LIM1 1.0")
         for _ in range(20):               # 'param show' reads MAVProxy's cache: until the answer is in it
             time.sleep(0.25)

@@ -25,7 +25,7 @@ from companion.tools.metrics import read_truth as read_truth_columns
 from mavlink_msgs.profile import load_profile
 from mavlink_msgs.scenario import load_scenario
 
-FLY_S = 6.0          # s through the companion (its counters line comes every 5 s); straight: STRAIGHT_S
+FLY_S = 4.0          # s through the companion (its counters: the line it writes when stopped); straight: STRAIGHT_S
 STRAIGHT_S = 3.0
 
 
@@ -90,6 +90,7 @@ def flight(tmp_path, kind: str, through: bool):
             start_plant(procs, scn, truth, connect=f"udpout:127.0.0.1:{port}")
         rep = fly(port, kind, FLY_S if through else STRAIGHT_S)
         if through:
+            procs["companion"].stop(check=True)          # SIGTERM: it writes its counters line as it exits
             counters = companion_counters(procs)
         procs["plant"].stop()
     cols = read_truth_columns(truth)

@@ -91,12 +91,25 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dposv   # scipy: filterpy's own dependency
 
 from mavlink_msgs.attitude import euler_to_rotmat, wrap_pi
 from mavlink_msgs.profile import Profile
 
 from .bridge import RATE_LOOP_HZ
+
+
+def _dposv():
+    """LAPACK's Cholesky solve (scipy, filterpy's own dependency), imported when the reference first updates:
+    ``scipy.linalg`` costs 0.3 s of a launch, and the native core never calls it (issue 11: commanding within
+    a second of launch)."""
+    global _DPOSV
+    if _DPOSV is None:
+        from scipy.linalg.lapack import dposv
+        _DPOSV = dposv
+    return _DPOSV
+
+
+_DPOSV = None
 
 
 def _kalman_filter_class():
@@ -107,7 +120,8 @@ def _kalman_filter_class():
     restarted companion must be commanding within a second (issue 11).  Here the one module we use,
     ``filterpy/kalman/kalman_filter.py``, is loaded under its own name with the two packages above it present
     but not run, and the one name it takes from ``filterpy.stats`` (``logpdf``, for a likelihood we never ask
-    for) is a stand-in that imports the real one if it is ever called.  The stand-ins are removed at once: a
+    for) is a stand-in that imports the real one if it is ever called; ``filterpy.common`` is its helpers module
+    alone (the package imports scipy.linalg).  The stand-ins are removed at once: a
     later ``import filterpy`` (the tests do) runs the real packages, which find this module and reuse it."""
     import importlib.util
     import sys
@@ -122,6 +136,12 @@ def _kalman_filter_class():
             m = types.ModuleType(pkg)
             m.__path__ = [path]
             stand_ins[pkg] = m
+    if "filterpy.common" not in sys.modules:
+        # Its __init__ imports discretization and kinematic, which import scipy.linalg (0.3 s): the module
+        # takes only pretty_str and reshape_z, from helpers.py, which imports numpy alone.
+        common = types.ModuleType("filterpy.common")
+        common.__path__ = [root + "/common"]
+        stand_ins["filterpy.common"] = common
     if "filterpy.stats" not in sys.modules:
         stats = types.ModuleType("filterpy.stats")
 
@@ -132,6 +152,10 @@ def _kalman_filter_class():
         stand_ins["filterpy.stats"] = stats
     sys.modules.update(stand_ins)
     try:
+        if "filterpy.common" in stand_ins:
+            helpers = importlib.import_module("filterpy.common.helpers")
+            stand_ins["filterpy.common"].pretty_str = helpers.pretty_str
+            stand_ins["filterpy.common"].reshape_z = helpers.reshape_z
         spec = importlib.util.spec_from_file_location(name, root + "/kalman/kalman_filter.py")
         module = importlib.util.module_from_spec(spec)
         sys.modules[name] = module
@@ -616,7 +640,7 @@ class StateEstimator:
         S += R                                   # H P Hᵀ + R
         # Kᵀ = S⁻¹ H P by Cholesky; LAPACK works in place on Fortran-ordered copies: Sᵀ (= S) and
         # (P Hᵀ)ᵀ (= H P), the transposes of C-ordered arrays, are that already.
-        _, KT, info = dposv(S.T, P.take(rows, 1).T, overwrite_a=1, overwrite_b=1)
+        _, KT, info = _dposv()(S.T, P.take(rows, 1).T, overwrite_a=1, overwrite_b=1)
         if info != 0:                            # S not numerically positive definite: LU, as filterpy
             KT = np.linalg.solve(P.take(block) + R, HP)
         K = KT.T
