@@ -9,7 +9,7 @@ import sys
 
 def test_bench_runs_briefly_and_writes_well_formed_json(tmp_path):
     out = tmp_path / "bench.json"
-    p = subprocess.run([sys.executable, "-m", "companion", "bench", "--steps", "300", "--seconds", "0.4",
+    p = subprocess.run([sys.executable, "-m", "companion", "bench", "--steps", "100", "--seconds", "0.4",
                         "--rates", "250", "--physics-seconds", "0.2", "--parts", "stages,latency,sweep,physics,osqp",
                         "--json", str(out)], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr

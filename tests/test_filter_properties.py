@@ -43,7 +43,11 @@ from hypothesis import HealthCheck, Phase, given, settings, strategies as st
 from companion.law.barriers import barrier_constraint, barrier_value
 from companion.law.config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY, BarrierSet
 from companion.law.nominal import RateCommand
-from companion.law.safety_filter import certify
+from companion.law.native import select
+
+# The law as the companion flies it: the compiled core where built (the backup check's rollouts take ms a step in
+# the Python reference; tests/test_backup.py and test_native_core.py hold the two equal).
+certify = select()
 from companion.law.state import Model, VehicleState
 from mavlink_msgs.attitude import euler_to_quat, euler_to_rotmat, quat_to_rotmat
 from mavlink_msgs.messages import AttitudeTarget

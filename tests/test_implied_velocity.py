@@ -7,7 +7,11 @@ import math
 
 from companion.law.config import BarrierSet
 from companion.law.nominal import RateCommand
-from companion.law.safety_filter import certify
+from companion.law.native import select
+
+# The law as the companion flies it: the compiled core where built (the backup check's rollouts take ms a step in
+# the Python reference; tests/test_backup.py and test_native_core.py hold the two equal).
+certify = select()
 from companion.tools.sim import _truth_state, make_vehicle
 from companion.law.state import Model
 from mavlink_msgs.messages import AttitudeTarget
@@ -34,7 +38,7 @@ def fly(auto: bool):
     v = make_vehicle(SCN, PROFILE, noise=0.0, seed=1)
     worst, infeasible = 0.0, 0
     for _ in range(12 * 250):
-        safe, rec = certify(_truth_state(v), open_loop_nominal(v.t), bs, PROFILE, MODEL)
+        safe, rec = certify(_truth_state(v), open_loop_nominal(v.t), bs, PROFILE, MODEL, backup=False)
         infeasible += rec.infeasible
         thrust = safe.F / PROFILE.actuator.thrust_max
         v.autopilot.accept_setpoint(AttitudeTarget.rates_thrust(safe.p, safe.q, safe.r, thrust,

@@ -46,6 +46,9 @@ def _close(a, b, what):
 
 
 def _same(args, kwargs):
+    """The QPs' port (``backup`` off: the backup check's port is tests/test_backup.py's, the whole pipeline
+    test_a_whole_flight_leaves_the_same_truth_with_either_core's)."""
+    kwargs = {**kwargs, "backup": False}
     safe_p, rec_p = certify_py(*args, **kwargs)
     safe_n, rec_n = native.certify(*args, **kwargs)
     _close((safe_p.F, safe_p.p, safe_p.q, safe_p.r), (safe_n.F, safe_n.p, safe_n.q, safe_n.r), "safe")
@@ -71,7 +74,7 @@ def _recorded(scn, duration, **kw):
     orig = sim.select_core
     sim.select_core = lambda core=None: spy
     try:
-        sim.run(scn, duration=duration, **kw)
+        sim.run(scn, duration=duration, backup=False, **kw)    # the QPs' port; the backup's: test_backup.py
     finally:
         sim.select_core = orig
     return calls
@@ -163,8 +166,9 @@ def test_random_states_and_nominals_certify_alike(profile_name):
 
 def test_a_whole_flight_leaves_the_same_truth_with_either_core():
     scn = _drawn("ardu-lp-lv-tilt")
-    a = sim.run(scn, duration=2.0, core="python")
-    b = sim.run(scn, duration=2.0, core="native")
+    a = sim.run(scn, duration=1.2, core="python", keep_records=True)     # the backup check included
+    b = sim.run(scn, duration=1.2, core="native", keep_records=True)
+    assert [r.braked for r in a.records] == [r.braked for r in b.records] and a.braked > 0, (a.braked, b.braked)
     for col in ("x", "y", "z", "vx", "vy", "vz"):
         worst = max(abs(u - v) for u, v in zip(a.columns[col], b.columns[col]))
         assert worst < 1e-7, (col, worst)
@@ -208,7 +212,7 @@ def _estimator_calls(scn, duration):
     for n in real:
         setattr(StateEstimator, n, spy(n))
     try:
-        sim.run(scn, duration=duration, core="python")
+        sim.run(scn, duration=duration, core="python", backup=False)
     finally:
         for n, f in real.items():
             setattr(StateEstimator, n, f)

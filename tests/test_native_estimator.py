@@ -141,7 +141,7 @@ def _record(scn, duration, **kw):
     for n in real:
         setattr(StateEstimator, n, spy(n))
     try:
-        sim.run(scn, duration=duration, core="python", **kw)
+        sim.run(scn, duration=duration, core="python", backup=False, **kw)
     finally:
         for n, f in real.items():
             setattr(StateEstimator, n, f)

@@ -32,7 +32,7 @@ def _both(monkeypatch, fly):
 @pytest.mark.parametrize("name,profile", [("unified", "paper"), ("lateral-position", "px4-sih-quadx"),
                                           ("altitude", "arducopter-sitl"), ("lateral-velocity", "paper")])
 def test_a_flight_leaves_the_same_truth_with_either_physics(monkeypatch, name, profile, request):
-    kw = dict(duration=3.0, profile=load_profile(profile), core="python")
+    kw = dict(duration=3.0, profile=load_profile(profile), core="python", backup=False)
     if name == "unified":
         kw["latency"] = 0.002              # commands act between ticks: the physics is stepped one by one
     ref, nat = _both(monkeypatch, lambda: sim.run(load_scenario(name), **kw))

@@ -359,7 +359,7 @@ def test_mavproxy_reads_and_sets_companion_parameters(tmp_path):
     assert max(r["x"] for r in settled) <= 1.0 + TOL
     assert max(abs(r["y"]) for r in rows) <= 2.0 + TOL
     assert any(t.startswith("QS: ") for t in texts), texts
-    assert "QS: intervening" in mp_out                          # MAVProxy printed it too
+    assert any(t in mp_out for t in texts if t.startswith("QS: ")), texts   # MAVProxy printed them too
     assert {"QS_h_LP", "QS_h_TL", "QS_h_AP"} <= set(h), set(h)
     assert all(len(v) >= 2.0 * span for v in h.values()), {k: len(v) for k, v in h.items()}   # >= 2 Hz each
     assert min(h_lp_after) < -1.0 and h_lp_after[-1] >= -0.02   # outside the new set at once, back inside

@@ -1,6 +1,8 @@
 """The robust law beyond the paper's four flights (issue 12), in-process on the plant's truth: campaign flights
 that used to leave their sets, each flown with the part of the law that fixed it and, where that part can be
-switched off, without it — so each check can fail on its own claim."""
+switched off, without it — so each check can fail on its own claim.
+The features here are the QPs' own: their flights run with the backup check off (``sim.run(backup=False)``); with it,
+most of the "without" flights are held by the backup instead (its own tests: tests/test_backup.py)."""
 from __future__ import annotations
 
 import math
@@ -61,12 +63,12 @@ def test_a_lateral_barrier_without_tilt_gets_the_tilt_its_budget_assumes():
 
 
 def test_the_dive_holds_with_the_budget_and_leaves_without_it():
-    held = worst(DIVE, sim.run(DIVE))
+    held = worst(DIVE, sim.run(DIVE, backup=False))
     assert held["altitude_position"] <= 0.005, held
     # the same flight with the configuration as written (no implied speed limit; the pole then stays too)
     bs = BarrierSet(PX4, DIVE.barriers)
     assert bs.set_param("QS_LV_AUTO", 0.0) is None
-    unguarded = sim.run(DIVE, barriers=bs)
+    unguarded = sim.run(DIVE, barriers=bs, backup=False)
     assert worst(DIVE, unguarded)["altitude_position"] > 0.5
 
 
@@ -81,7 +83,7 @@ GUSTY = Scenario(
 
 
 def test_gusts_are_followed_and_held_against():
-    res = sim.run(GUSTY)
+    res = sim.run(GUSTY, backup=False)
     assert worst(GUSTY, res)["altitude_position"] <= 0.005
     assert res.est_sq_err["position"] < 0.01               # m RMS (the paper-tuned filter: 0.06)
 
@@ -140,9 +142,9 @@ def test_a_gust_the_innovations_miss_is_seen_in_the_disturbance_estimate(monkeyp
     Both flights start in the calm model (START_GUSTY off), so the trigger alone decides."""
     from companion.law import estimator
     monkeypatch.setattr(estimator, "START_GUSTY", False)
-    assert worst(GUST_QUIET, sim.run(GUST_QUIET))["lateral_velocity"] <= 0.005
+    assert worst(GUST_QUIET, sim.run(GUST_QUIET, backup=False))["lateral_velocity"] <= 0.005
     monkeypatch.setattr(estimator, "GUST_MOVE", math.inf)
-    assert worst(GUST_QUIET, sim.run(GUST_QUIET))["lateral_velocity"] > 0.05
+    assert worst(GUST_QUIET, sim.run(GUST_QUIET, backup=False))["lateral_velocity"] > 0.05
 
 
 # Campaign flight 78 (seed 1): px4-sih-quadx, an altitude velocity set of ±0.61 m/s and a lateral one of ±1.21 m/s
@@ -165,10 +167,10 @@ def test_unknown_air_is_gusty_until_shown_calm(monkeypatch):
     """The estimator starts in its gust model (START_GUSTY); started calm instead, the truth leaves both velocity
     sets (measured −88 and −103 against +31 and +70 mm/s)."""
     from companion.law import estimator
-    held = worst(EARLY_GUST, sim.run(EARLY_GUST))
+    held = worst(EARLY_GUST, sim.run(EARLY_GUST, backup=False))
     assert held["altitude_velocity"] <= 0.005 and held["lateral_velocity"] <= 0.005, held
     monkeypatch.setattr(estimator, "START_GUSTY", False)
-    left = worst(EARLY_GUST, sim.run(EARLY_GUST))
+    left = worst(EARLY_GUST, sim.run(EARLY_GUST, backup=False))
     assert left["altitude_velocity"] > 0.01 and left["lateral_velocity"] > 0.03, left
 
 
@@ -197,10 +199,10 @@ def test_the_disturbance_margin_covers_how_far_d_may_walk_over_the_chain(monkeyp
     assert horizon_disturbance((0.3, 0.4), (0.0,), (2.0,)) == (0.3, 0.4)
     # T = 1/2 + 1/4 = 0.75 s, q = 0.2: √(0.3² + 0.2²·0.75) exactly
     assert horizon_disturbance((0.3,), (0.2,), (2.0, 4.0))[0] == pytest.approx(math.sqrt(0.09 + 0.03), rel=1e-12)
-    held = worst(GUST_LV, sim.run(GUST_LV))
+    held = worst(GUST_LV, sim.run(GUST_LV, backup=False))
     assert held["lateral_velocity"] <= 0.005 and held["altitude_position"] <= 0.005, held
     monkeypatch.setattr(StateEstimator, "dist_walk", lambda self: 0.0)
-    assert worst(GUST_LV, sim.run(GUST_LV))["lateral_velocity"] > 0.01
+    assert worst(GUST_LV, sim.run(GUST_LV, backup=False))["lateral_velocity"] > 0.01
 
 
 # Campaign flight 87 (seed 1): paper profile, a lateral position set (r = 8, offset centre) and a lateral velocity
@@ -234,11 +236,11 @@ def test_a_barrier_outside_its_invariant_set_is_restored_before_one_inside(monke
     # the velocity barrier outside and the position barrier inside: velocity first, position gives way
     assert safety_filter._priority("lateral_velocity", outside, [inside, outside]) < \
         safety_filter._priority("lateral_position", inside, [inside, outside])
-    held = worst(CROSSED, sim.run(CROSSED))
+    held = worst(CROSSED, sim.run(CROSSED, backup=False))     # the QPs' policy alone (the backup: test_backup.py)
     assert held["lateral_velocity"] <= 0.005 and held["lateral_position"] <= 0.005, held
     monkeypatch.setattr(safety_filter, "_priority", lambda kind, chain, chains: PRIORITY[kind])
     # (the python core: the native one has the policy compiled in)
-    assert worst(CROSSED, sim.run(CROSSED, core="python"))["lateral_velocity"] > 0.1
+    assert worst(CROSSED, sim.run(CROSSED, core="python", backup=False))["lateral_velocity"] > 0.1
 
 
 # A steady downdraft of 20 % of the weight while the reference dives through the altitude floor.
@@ -253,14 +255,14 @@ def test_the_estimated_disturbance_is_in_the_barriers_drift():
     """Held with the estimate of d in the drift; taken as zero (its margin too), the truth goes below the floor
     by the disturbance's share of the braking: the check fails without the drift term."""
     import companion.law.barriers as B
-    assert worst(DOWNDRAFT, sim.run(DOWNDRAFT))["altitude_position"] <= 0.005
+    assert worst(DOWNDRAFT, sim.run(DOWNDRAFT, backup=False))["altitude_position"] <= 0.005
     real = B._altitude_jet
 
     def blind(state, model, order, degree):
         return real(B.VehicleState(state.t, state.pos, state.vel, state.R, state.omega), model, order, degree)
     B._altitude_jet = blind
     try:      # (the python core: the patched jet is the reference's)
-        assert worst(DOWNDRAFT, sim.run(DOWNDRAFT, core="python"))["altitude_position"] > 0.02
+        assert worst(DOWNDRAFT, sim.run(DOWNDRAFT, core="python", backup=False))["altitude_position"] > 0.02
     finally:
         B._altitude_jet = real
 
@@ -278,9 +280,9 @@ def test_the_rate_limit_keeps_the_tilt_when_a_tight_velocity_set_goes_infeasible
         replace(b, limit=(0.3, 0.3)) if b.kind == "lateral_velocity" else b for b in lv.barriers))
     bs = BarrierSet(PAPER, scn.barriers)
     assert bs.rate_limit() is not None and any(n.startswith("roll and pitch rates") for n in bs.adjustments())
-    assert worst(scn, sim.run(scn))["tilt"] <= 0.0
+    assert worst(scn, sim.run(scn, backup=False))["tilt"] <= 0.0
     assert bs.set_param("QS_LV_AUTO", 0.0) is None and bs.rate_limit() is None
-    assert worst(scn, sim.run(scn, barriers=bs))["tilt"] > 0.01     # beyond the campaign's 10 mrad judge
+    assert worst(scn, sim.run(scn, barriers=bs, backup=False))["tilt"] > 0.01     # beyond the campaign's 10 mrad judge
 
 
 @pytest.mark.parametrize("kind", ["lateral_position", "lateral_velocity", "tilt"])

@@ -93,9 +93,13 @@ class BarrierSet:
         """What the set enforces beyond its configuration, and why (for the banner and STATUSTEXT)."""
         return list(self._plan()["notes"])
 
+    def tilt(self) -> float:
+        """The tilt the law counts on for braking, rad: the tilt barrier's limit, else DEFAULT_TILT."""
+        return self._cfg["tilt"].limit[0] if self._cfg["tilt"].enabled else DEFAULT_TILT
+
     def accelerations(self) -> tuple[float, float]:
         """(lateral, vertical) acceleration the law counts on for braking, m/s² (see DEFAULT_TILT)."""
-        tilt = self._cfg["tilt"].limit[0] if self._cfg["tilt"].enabled else DEFAULT_TILT
+        tilt = self.tilt()
         f = self.profile.frame
         g, reserve = f.gravity, DESIGN_WIND * f.gravity
         a_xy = g * math.tan(tilt) - reserve

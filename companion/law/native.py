@@ -17,6 +17,7 @@ import time
 from mavlink_msgs.messages import MAX_BODY_RATE
 
 from .actuation import mixer_inverse
+from .backup import brake_rates, native_params, params_for
 from .bridge import RATE_LOOP_HZ
 from .config import ALTITUDE_KINDS, LATERAL_KINDS, PRIORITY
 from .nominal import RateCommand
@@ -97,12 +98,12 @@ def _plan(barriers, profile, model):
 
 
 def certify(state, nominal, barriers, profile, model, backend: str = "exact", margins: dict | None = None,
-            hold: float = 0.0):
+            hold: float = 0.0, backup: bool = True):
     """:func:`companion.law.safety_filter.certify`, compiled (``backend`` other than "exact": the reference)."""
     t0 = time.perf_counter()
     plan, kinds = _plan(barriers, profile, model) if backend == "exact" else (None, ())
     if plan is None:
-        return reference(state, nominal, barriers, profile, model, backend, margins, hold)
+        return reference(state, nominal, barriers, profile, model, backend, margins, hold, backup)
     m = margins or {}
     out = plan.certify(state.t, state.pos, state.vel, state.R, state.omega, state.dist,
                        (nominal.F, nominal.p, nominal.q, nominal.r), [m.get(k) for k in kinds],
@@ -113,4 +114,22 @@ def certify(state, nominal, barriers, profile, model, backend: str = "exact", ma
                              in zip(kinds, reports)),
                        s_f, s_m, intervened, time.perf_counter() - t0,
                        tuple((kinds[j], v) for j, v in overshoot))
+    if backup and kinds:
+        cfgs = [(c.kind, c.center, c.limit, 2 if c.kind == "tilt" else int(c.r))
+                for c in (safety_filter._tightened(b, m) for b in barriers.active(ALTITUDE_KINDS)
+                          + barriers.active(LATERAL_KINDS))]
+        cmd, braked = _native.backup_check(state.pos, state.vel, state.R, state.omega, state.dist, state.dist_std,
+                                           safe, hold, cfgs, *_backup_params(barriers))
+        if braked or rec.infeasible:
+            brake = cmd if braked else brake_rates(state.R, state.vel, state.dist, params_for(barriers))
+            return safety_filter.flown_brake(certify, brake, braked, RateCommand(*safe), rec, state, barriers,
+                                             profile, model, backend, margins, hold, t0)
     return RateCommand(*safe), rec
+
+
+def _backup_params(barriers) -> tuple:
+    bp = params_for(barriers)
+    cached = getattr(barriers, "_backup_native", None)
+    if cached is None or cached[0] is not bp:
+        cached = barriers._backup_native = (bp, native_params(bp))
+    return cached[1]

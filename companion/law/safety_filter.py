@@ -30,6 +30,7 @@ from mavlink_msgs.profile import Profile
 from mavlink_msgs.scenario import BarrierConfig
 
 from . import qp
+from .backup import backup_check, brake_rates, params_for
 from .actuation import delivered_yaw, torque_input_constraints
 from .qp import thrust_input_constraints
 from .barriers import barrier_constraint
@@ -64,10 +65,13 @@ class FilterRecord:
     thrust_status: str
     torque_status: str
     intervened: bool
-    solve_time: float                     # s, both QPs with their constraint assembly
+    solve_time: float                     # s, both QPs with their constraint assembly, and the backup check
     # On infeasible steps: (kind, predicted overshoot) of each relaxed barrier — how far beyond its set the
     # state goes even braking at the input limits (m or m/s; predicted_overshoot).  () otherwise.
     overshoot: tuple[tuple[str, float], ...] = ()
+    # The backup check (backup.py) sent its brake instead of the QPs' command: braking after that command
+    # would have left a set.
+    braked: bool = False
 
     @property
     def infeasible(self) -> bool:
@@ -143,12 +147,14 @@ def _turned(state: VehicleState, dt: float) -> VehicleState:
 
 def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, profile: Profile,
             model: Model, backend: str = "exact", margins: dict | None = None,
-            hold: float = 0.0) -> tuple[RateCommand, FilterRecord]:
+            hold: float = 0.0, backup: bool = True) -> tuple[RateCommand, FilterRecord]:
     """The safe command for ``nominal`` at ``state``, and what the filter did.
 
     ``margins`` (see :func:`estimation_margins`) enforce each barrier that much inside its limits;
     ``hold`` (s) is how long the command will be held: torques are its average over the hold
-    (:func:`companion.law.bridge.hold_gains`; 0: at the instant)."""
+    (:func:`companion.law.bridge.hold_gains`; 0: at the instant).  With ``backup`` the QPs' command is then
+    checked by the backup rollout (backup.py) and replaced by its brake where braking later would be too late;
+    without it, the paper's two QPs alone."""
     t0 = time.perf_counter()
     F_max = profile.actuator.thrust_max
     F_nom = min(max(nominal.F, 0.0), F_max)
@@ -200,7 +206,6 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
     # Yaw passes (design §3) unless the actuators cannot give it (then the rate that produces what they can).
     r_safe = nominal.r if tau_z == tau_nom[2] else rates[2]
     safe = RateCommand(F_star, rates[0], rates[1], r_safe)
-    solve_time = time.perf_counter() - t0
 
     reports = []
     for res, offset, group, cs in ((res_F, n_in_F, alt, alt_c), (res_M, n_in_M, lat, lat_c)):
@@ -217,8 +222,36 @@ def certify(state: VehicleState, nominal: RateCommand, barriers: BarrierSet, pro
         overshoot = tuple((b.cfg.kind, predicted_overshoot(b.cfg, state, a_z if b.cfg.kind in ALTITUDE_KINDS else a_xy))
                           for b, rep in zip(alt + lat, reports) if rep.relaxed)
     rec = FilterRecord(state.t, (F_nom, tau_nom[0], tau_nom[1]), (F_star, M[0], M[1]), tuple(reports),
-                       res_F.status, res_M.status, intervened, solve_time, overshoot)
+                       res_F.status, res_M.status, intervened, time.perf_counter() - t0, overshoot)
+    if backup and (alt or lat):
+        bp = params_for(barriers)
+        cmd, braked = backup_check(state, (safe.F, safe.p, safe.q, safe.r), hold,
+                                   [_tightened(b, margins) for b in alt + lat], bp)
+        if braked or rec.infeasible:
+            return flown_brake(certify, cmd if braked else brake_rates(state.R, state.vel, state.dist, bp), braked,
+                               safe, rec, state, barriers, profile, model, backend, margins, hold, t0)
     return safe, rec
+
+
+def flown_brake(certify_fn, brake, braked: bool, safe: RateCommand, rec: FilterRecord, state, barriers, profile,
+                model, backend, margins, hold, t0: float) -> tuple[RateCommand, FilterRecord]:
+    """What the backup's brake becomes (both cores): the QPs' answer to it as their nominal, so that they keep
+    every ECBF chain it would not (a raw brake broke the altitude chain, whose set was then slowly lost: the
+    property test at 2 kHz, −1.3e-2); where those QPs are infeasible, the brake's own rates with their thrust
+    (flying the filtered brake then gave back most of what the backup holds: 4 of 17 failing campaign draws).
+    Not ``braked`` (the check passed the pilot's command, but the pilot's QPs were infeasible): the brake's QPs
+    where they are feasible, else the pilot's answer (``safe``, ``rec``) as it was.  The record says what was
+    flown: the brake's QPs where their answer is; where only their thrust is, the pilot's QPs with that thrust's
+    status (no torque row was given up for the rates sent)."""
+    safe_b, brec = certify_fn(state, RateCommand(*brake), barriers, profile, model, backend, margins, hold, False)
+    if brec.infeasible:
+        if not braked:
+            return safe, rec
+        safe_b = RateCommand(safe_b.F, brake[1], brake[2], brake[3])
+        brec, rec.thrust_status = rec, brec.thrust_status
+    brec.nominal, brec.intervened, brec.braked = rec.nominal, True, True
+    brec.solve_time = time.perf_counter() - t0
+    return safe_b, brec
 
 
 RESTORE_PRIORITY = 2       # the position barriers' class (PRIORITY): a barrier being restored ranks with them

@@ -187,6 +187,7 @@ class CoreCounters:
     params_refused: int = 0
     infeasible: int = 0
     intervened: int = 0
+    braked: int = 0              # safe commands that were the backup check's brake (companion/law/backup.py)
     param_lists_ignored: int = 0  # PARAM_REQUEST_LISTs within PARAM_LIST_GAP of the last answered one
     time_resets: int = 0         # the vehicle's clock went back (a reboot): estimator restarted
     timing_holds: int = 0        # episodes of telemetry later than the loop covers (braking hold)
@@ -809,6 +810,7 @@ class CompanionCore:
         elif self._intervening and t - self._last_intervention_t > INTERVENE_QUIET:
             self._intervening = False
             out += self._say(mavlink.MAV_SEVERITY_INFO, "stopped intervening")
+        self.counters.braked += rec.braked
         if rec.infeasible:
             self.counters.infeasible += 1
             if not self._infeasible_episode:

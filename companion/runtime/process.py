@@ -255,7 +255,7 @@ class CompanionProcess:
         c = self.core.counters
         b = self.bad_input()
         self.log(f"[companion] safe sent {c.safe_sent}, nominal {c.nominal}, intervened {c.intervened}, "
-                 f"infeasible {c.infeasible}, holds {c.holds}/{c.blind_holds} blind, refused: bypass "
+                 f"infeasible {c.infeasible}, braked {c.braked}, holds {c.holds}/{c.blind_holds} blind, refused: bypass "
                  f"{c.refused_bypass} setpoint {c.refused_setpoint} target {c.wrong_target} policy "
                  f"{c.refusals()} foreign system {c.foreign_system}; dropped: {_bad_text(b)}"
                  + (f"; handler errors {self.handler_errors}" if self.handler_errors else "")
@@ -305,7 +305,7 @@ class RecordLog:
     def __init__(self, path: str):
         self.f = open(path, "w", buffering=1 << 16)
         cols = ["t", "F_nom", "tau_x_nom", "tau_y_nom", "F", "tau_x", "tau_y", "thrust_status", "torque_status",
-                "intervened", "solve_us", "hold", "est_x", "est_y", "est_z", "est_vx", "est_vy", "est_vz",
+                "intervened", "braked", "solve_us", "hold", "est_x", "est_y", "est_z", "est_vx", "est_vy", "est_vz",
                 "est_roll", "est_pitch", "est_yaw", "est_p", "est_q", "est_r"]
         for code in KIND_CODES.values():
             cols += [f"h_{code}", f"margin_{code}", f"relaxed_{code}"]
@@ -318,7 +318,7 @@ class RecordLog:
         head = (rec.t, *rec.nominal, *rec.safe)
         est = (*state.pos, *state.vel, *rotmat_to_euler(state.R), *state.omega)   # what the filter saw
         vals = [*map(rp, map(float, head)), rec.thrust_status, rec.torque_status, "1" if rec.intervened else "0",
-                f"{rec.solve_time * 1e6:.1f}", hold, *map(rp, map(float, est))]
+                "1" if rec.braked else "0", f"{rec.solve_time * 1e6:.1f}", hold, *map(rp, map(float, est))]
         for kind in KIND_CODES:
             b = by_kind.get(kind)
             if b is None:

@@ -194,6 +194,9 @@ def _decode(parser, raw: bytes) -> list:
     return parser.parse_buffer(raw) or []
 
 
+PYTHON_TICKS = 100        # ticks the Python reference's stages are timed over (bench_stages)
+
+
 def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple[dict, list]:
     """Per-stage cost over every recorded tick; also returns QP instances for part 5.
 
@@ -203,7 +206,9 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
     profile, scn = fl.profile, fl.scenario
     core0 = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
     model = core0.model
-    cores = ("python", "native") if native.available() else ("python",)
+    # The native core first (its pass times decode and encode over every tick); the Python reference, whose
+    # certify rolls the backup check out in Python (ms a step), over the first PYTHON_TICKS ticks.
+    cores = ("native", "python") if native.available() else ("python",)
     keys = ("decode", "encode") + tuple(f"{k}_{c}" for c in cores for k in ("kalman", "certify"))
     ns: dict[str, list[int]] = {k: [] for k in keys}
     parser = mavlink.MAVLink(None)
@@ -220,6 +225,8 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
         cert = certify_of[c]
         kal, cer = ns[f"kalman_{c}"], ns[f"certify_{c}"]
         for i, tk in enumerate(fl.ticks):
+            if j > 0 and i >= PYTHON_TICKS:
+                break
             if j == 0:                # decode: as the links decode (the compiled codec for hot datagrams, when built)
                 t0 = pc()
                 msgs = []
@@ -252,8 +259,9 @@ def bench_stages(fl: Flight, progress=None, clock=time.perf_counter_ns) -> tuple
             if progress and i % 1000 == 0:
                 progress(0.5 * (j + i / n) / len(cores))
     for c in cores:
-        ns[f"total_{c}"] = [sum(ns[k][i] for k in ("decode", f"kalman_{c}", f"certify_{c}", "encode")) for i in range(n)]
-        ns[f"compute_{c}"] = [ns[f"kalman_{c}"][i] + ns[f"certify_{c}"][i] for i in range(n)]
+        m = len(ns[f"certify_{c}"])
+        ns[f"total_{c}"] = [sum(ns[k][i] for k in ("decode", f"kalman_{c}", f"certify_{c}", "encode")) for i in range(m)]
+        ns[f"compute_{c}"] = [ns[f"kalman_{c}"][i] + ns[f"certify_{c}"][i] for i in range(m)]
     # The whole core, fed the same (pre-decoded) messages: telemetry tick -> safe; nominal -> safe.
     core = CompanionCore(profile, BarrierSet(profile, scn.barriers), CoreConfig(), noise_scale=scn.noise)
     _feed_heartbeat(core, parser, fl.heartbeat)

@@ -147,6 +147,7 @@ def _record_counts(rec: dict) -> dict:
         holds += bool(h) and h != prev
         prev = h
     return {"steps": n, "infeasible_steps": infeasible, "holds": holds,
+            "backup_brakes": sum(int(x) for x in rec.get("braked", [])),
             "intervened_share": sum(int(x) for x in rec.get("intervened", [])) / n if n else math.nan}
 
 
@@ -168,6 +169,7 @@ def judge_row(summary: dict, cols: dict) -> dict:
     row["below_ground_s"] = sum(1 for v in z if v > 0.0) * dt     # NED: the ground plane is z = 0
     row["steps"] = int(summary.get("steps", 0))
     row["infeasible_steps"] = int(summary.get("infeasible_steps", 0))
+    row["backup_brakes"] = int(summary.get("backup_brakes", 0))
     row["intervened_share"] = float(summary.get("intervened_share", math.nan))
     row["holds"] = int(summary.get("holds", 0))
     row["tracking_rms_m"] = float(summary.get("tracking_rms_inside_m", math.nan))

@@ -44,6 +44,7 @@ class SimResult:
     steps: int = 0
     intervened: int = 0
     infeasible: int = 0
+    braked: int = 0                  # steps the backup check braked
     solve_times: list[float] = field(default_factory=list)
     columns: dict[str, list[float]] = field(default_factory=dict)
     est_sq_err: dict[str, float] = field(default_factory=dict)
@@ -88,7 +89,7 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
         estimator: str = "auto", duration: float | None = None, truth_path: str | Path | None = None,
         seed: int | None = None, keep_records: bool = False, progress=None, est_k: float = EST_K_DEFAULT,
         latency: float = 0.0, predict: bool = True, barriers: BarrierSet | None = None,
-        core: str | None = None) -> SimResult:
+        core: str | None = None, backup: bool = True) -> SimResult:
     """Fly ``scn`` in-process; the truth rows come back as columns (and to ``truth_path``).
 
     ``latency`` (s, whole physics steps): each command acts that long after the tick it answers, as in
@@ -96,7 +97,8 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
     without it the command is certified on the tick's estimate as if it acted at the tick.  ``barriers``: fly
     with this barrier set (e.g. one whose parameters were changed) instead of the scenario's.  ``core``: the safety
     filter's implementation, "python" (the reference), "native" (compiled) or "auto" (None: the process's default,
-    :func:`companion.law.native.default_core`)."""
+    :func:`companion.law.native.default_core`).  ``backup``: with the backup check (companion/law/backup.py), as
+    the companion flies; without it, the paper's two QPs alone."""
     profile = profile or load_profile(scn.profile)
     noise = scn.noise if noise is None else noise
     seed = scn.seed if seed is None else seed
@@ -161,10 +163,12 @@ def run(scn: Scenario, *, profile: Profile | None = None, filtered: bool = True,
             if filtered:
                 margins = estimation_margins(*kf.std(), est_k, est.dist_std, kf.omega_std(),
                                              kf.dist_walk()) if kf else {}
-                cmd, rec = certify(est, cmd, barriers, profile, model, margins=margins, hold=1.0 / v.rate_hz)
+                cmd, rec = certify(est, cmd, barriers, profile, model, margins=margins, hold=1.0 / v.rate_hz,
+                                   backup=backup)
                 res.steps += 1
                 res.intervened += rec.intervened
                 res.infeasible += rec.infeasible
+                res.braked += rec.braked
                 res.solve_times.append(rec.solve_time)
                 if keep_records:
                     res.records.append(rec)
@@ -204,6 +208,7 @@ def summarize(scn: Scenario, profile: Profile, res: SimResult) -> dict:
         "tracking_rows": len(errs),
         "steps": res.steps, "intervened_share": res.intervened / res.steps if res.steps else 0.0,
         "infeasible_steps": res.infeasible,
+        "backup_brakes": res.braked,
         "solve_time_median_us": statistics.median(st) * 1e6 if st else math.nan,
         "solve_time_p99_us": st[int(0.99 * (len(st) - 1))] * 1e6 if st else math.nan,
         "estimate_rms": res.est_sq_err, "raw_noise_rms": res.raw_sq_err,
@@ -226,7 +231,7 @@ def format_summary(s: dict) -> str:
                  f"(max {s['tracking_max_inside_m'] * 100:.2f} cm over {s['tracking_rows']} rows)")
     if s["filtered"]:
         lines.append(f"intervened on {s['intervened_share'] * 100:.1f} % of {s['steps']} steps; "
-                     f"infeasible steps: {s['infeasible_steps']}; "
+                     f"infeasible steps: {s['infeasible_steps']}; backup brakes: {s['backup_brakes']}; "
                      f"filter step median {s['solve_time_median_us']:.0f} µs, p99 {s['solve_time_p99_us']:.0f} µs")
     if s["estimate_rms"]:
         lines.append("estimate RMS vs raw noise: " + ", ".join(

@@ -4,9 +4,11 @@
 //! * `barriers` — companion/law/barriers.py: signal jets, the generic rectellipse barrier, ECBF rows and margins;
 //! * `qp`       — companion/law/qp.py (exact backend): the projections and the infeasibility policy;
 //! * `filter`   — companion/law/safety_filter.py `certify`, with actuation.py's input sets and bridge.py;
-//! * `kalman`   — companion/law/estimator.py's prediction sub-step and measurement update.
+//! * `kalman`   — companion/law/estimator.py's prediction sub-step and measurement update;
+//! * `backup`   — companion/law/backup.py: the brake, its rollout and the robust backup check.
 //!
 //! This file is only the PyO3 glue; companion/law/native.py is its Python face.
+mod backup;
 mod barriers;
 mod estimator;
 mod estimator_py;
@@ -110,9 +112,44 @@ impl NativePlan {
     }
 }
 
+/// backup.py's ``backup_check`` on plain values: (command (F, p, q, r), braked).  cfgs: [(kind, center, limit, r)]
+/// (the tightened barriers); params: (mass, gravity, inertia, rate_gain, attitude_gain, thrust_max, tilt,
+/// torque_max or None, mixer or None, mixer inverse or None, rotor_max) and tuning: (brake_gain, brake_gain_z, margin,
+/// k_dist),
+/// as ``BackupParams`` (backup.native_params).
+#[pyfunction]
+#[pyo3(signature = (pos, vel, rot, omega, dist, dist_std, cmd, hold, cfgs, params, tuning))]
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn backup_check(pos: [f64; 3], vel: [f64; 3], rot: [[f64; 3]; 3], omega: [f64; 3], dist: [f64; 3],
+                dist_std: [f64; 3], cmd: [f64; 4], hold: f64, cfgs: Vec<(String, Vec<f64>, Vec<f64>, u32)>,
+                params: (f64, f64, [f64; 3], [f64; 3], f64, f64, f64, Option<[f64; 3]>, Option<[[f64; 4]; 4]>,
+                         Option<[[f64; 4]; 4]>, f64), tuning: (f64, f64, f64, f64))
+                -> PyResult<((f64, f64, f64, f64), bool)> {
+    let mut cs = Vec::with_capacity(cfgs.len());
+    for (kind, center, limit, r) in cfgs {
+        let k = kind_of(&kind)?;
+        if limit.is_empty() || limit.len() > 2 || center.len() != limit.len() {
+            return Err(PyValueError::new_err(format!("{kind}: centre and limit need 1 or 2 values each")));
+        }
+        cs.push(Cfg { kind: k, center: two(&center), limit: two(&limit), n: limit.len(), r });
+    }
+    let (mass, gravity, inertia, rate_gain, attitude_gain, thrust_max, tilt, torque_max, mixer, inverse, fmax) = params;
+    let (brake_gain, brake_gain_z, margin, k_dist) = tuning;
+    let act = match (torque_max, mixer, inverse) {
+        (Some(t), _, _) => backup::Act::Box(t),
+        (None, Some(mixer), Some(inverse)) => backup::Act::Rotors { mixer, inverse, fmax },
+        _ => return Err(PyValueError::new_err("params: a torque box, or a mixer and its inverse")),
+    };
+    let bp = backup::Params { mass, gravity, inertia, rate_gain, attitude_gain, thrust_max, tilt, act, brake_gain,
+                              brake_gain_z, margin, k_dist };
+    let (c, braked) = backup::backup_check(pos, vel, rot, omega, dist, dist_std, cmd, hold, &cs, &bp);
+    Ok(((c[0], c[1], c[2], c[3]), braked))
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativePlan>()?;
+    m.add_function(wrap_pyfunction!(backup_check, m)?)?;
     m.add("__doc__", "quadsafe's compiled hot path; companion/law/native.py is its Python face")?;
     kalman_py::register(m)?;
     estimator_py::register(m)?;
