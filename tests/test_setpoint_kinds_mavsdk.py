@@ -112,7 +112,9 @@ def test_mavsdk_setpoint_kind_through_companion_stays_inside(tmp_path, kind):
     assert all(e <= TOL for e in excess.values()), excess
 
 
-@pytest.mark.parametrize("kind", ["velocity-ned", "position-ned", "velocity-body", "attitude"])
+@pytest.mark.parametrize("kind", ["velocity-ned", "attitude",
+                                  pytest.param("position-ned", marks=pytest.mark.slow),     # (the slow forms:
+                                  pytest.param("velocity-body", marks=pytest.mark.slow)])   # a quadrant of a minute)
 def test_mavsdk_setpoint_kind_straight_to_the_plant_leaves(tmp_path, kind):
     _, _, excess, _ = flight(tmp_path, kind, through=False)
     assert excess["lateral_position"] > 0.1, excess

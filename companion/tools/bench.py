@@ -179,7 +179,8 @@ def _qp_instances(tk: Tick, barriers, profile, model) -> tuple:
         return res
     qp.solve_projection = spy
     try:
-        certify_python(tk.state, tk.nominal_cmd, barriers, profile, model, margins=tk.margins, hold=HOLD)
+        certify_python(tk.state, tk.nominal_cmd, barriers, profile, model, margins=tk.margins, hold=HOLD,
+                       backup=False)       # the pilot's two QPs (the backup's, if it braked, would follow)
     finally:
         qp.solve_projection = orig
     return seen[0], seen[1]
