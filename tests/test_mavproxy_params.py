@@ -302,6 +302,7 @@ def set_and_stop(mp: MAVProxy, reader, procs: ProcGroup):
     return after, confirmed, set_s, full, full[mark:], param_sets(mp), companion_stderr(procs)
 
 
+@pytest.mark.slow     # 15 s, 12.5 of them MAVProxy's FTP timeout; the signed set to 1:191 flies by default
 def test_mavproxy_defaults_param_set_reaches_the_companion(tmp_path):
     """(a) MAVProxy with its default settings and the companion's passphrase (``signing key``, the README's
     recipe): after its parameter download it finds QS_LP_LIM1 under the vehicle's component 1, ``param set

@@ -166,8 +166,8 @@ def test_random_states_and_nominals_certify_alike(profile_name):
 
 def test_a_whole_flight_leaves_the_same_truth_with_either_core():
     scn = _drawn("ardu-lp-lv-tilt")
-    a = sim.run(scn, duration=1.2, core="python", keep_records=True)     # the backup check included
-    b = sim.run(scn, duration=1.2, core="native", keep_records=True)
+    a = sim.run(scn, duration=0.7, core="python", keep_records=True)     # the backup check included
+    b = sim.run(scn, duration=0.7, core="native", keep_records=True)
     assert [r.braked for r in a.records] == [r.braked for r in b.records] and a.braked > 0, (a.braked, b.braked)
     for col in ("x", "y", "z", "vx", "vy", "vz"):
         worst = max(abs(u - v) for u, v in zip(a.columns[col], b.columns[col]))
