@@ -241,6 +241,7 @@ def test_lockstep_flights_run_three_processes_over_udp_per_task(tmp_path):
     assert all(any(math.isfinite(v) for k, v in r.items() if k.startswith("excess_") and v is not None) for r in rows)
 
 
+@pytest.mark.slow     # 10 s of a scheduler and workers of its own; the default run flies the local cluster
 def test_the_same_campaign_runs_on_an_existing_dask_cluster(tmp_path, flown):
     """--scheduler: a real `dask scheduler` and `dask worker` over loopback TCP, as on a user's cluster."""
     import socket

@@ -8,7 +8,9 @@ from mavlink_msgs.scenario import scenario_to_toml
 from test_robust_law import DIVE, DOWNDRAFT, GUSTY
 
 
-@pytest.mark.parametrize("scn", [DIVE, GUSTY, DOWNDRAFT], ids=lambda s: s.name)
+# The downdraft in the default run; the dive and the gusts in the slow forms (8 s each of real time).
+@pytest.mark.parametrize("scn", [pytest.param(DIVE, marks=pytest.mark.slow), pytest.param(GUSTY, marks=pytest.mark.slow),
+                                 DOWNDRAFT], ids=lambda s: s.name)
 def test_robust_law_flights_hold_in_real_time(tmp_path, scn):
     path = tmp_path / f"{scn.name}.toml"
     path.write_text(scenario_to_toml(scn))
