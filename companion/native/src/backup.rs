@@ -3,6 +3,7 @@
 //! last bits and make the same decisions (tests/test_backup.py).
 
 use crate::barriers::{Cfg, Kind};
+use crate::filter::gyroscopic;
 
 pub const HORIZON: f64 = 2.5;
 pub const STEP: f64 = 0.01;
@@ -84,11 +85,6 @@ fn saturate(f: f64, tau: [f64; 3], bp: &Params) -> (f64, [f64; 3]) {
             (w[0], [w[1], w[2], w[3]])
         }
     }
-}
-
-fn gyroscopic(w: [f64; 3], i: [f64; 3]) -> [f64; 3] {
-    let [p, q, r] = w;
-    [(i[2] - i[1]) * q * r, (i[0] - i[2]) * p * r, (i[1] - i[0]) * p * q]
 }
 
 struct Sim {

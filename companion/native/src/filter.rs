@@ -137,7 +137,7 @@ pub fn hold_gains(gain: [f64; 3], hold: f64, loop_hz: f64) -> [f64; 3] {
     out
 }
 
-fn gyroscopic(w: [f64; 3], i: [f64; 3]) -> [f64; 3] {
+pub(crate) fn gyroscopic(w: [f64; 3], i: [f64; 3]) -> [f64; 3] {
     let [p, q, r] = w;
     let [ix, iy, iz] = i;
     [(iz - iy) * q * r, (ix - iz) * p * r, (iy - ix) * p * q]
